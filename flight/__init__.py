@@ -1,0 +1,1 @@
+"""cg-swarm flight package."""
