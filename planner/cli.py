@@ -1,0 +1,19 @@
+"""`cg-planner`: the planner's command line (bench; run and status once the daemon lands)."""
+
+from __future__ import annotations
+
+import sys
+
+from flight.cli import dispatch
+
+_SUBCOMMANDS = ("planner.bench",)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return dispatch("cg-planner",
+                    "Constructability-Gramian planner for range-only swarm localization.",
+                    _SUBCOMMANDS, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,19 @@
+"""`cg-sim`: simulated swarms (kinematic Monte Carlo experiments, MuJoCo SITL runs)."""
+
+from __future__ import annotations
+
+import sys
+
+from flight.cli import dispatch
+
+_SUBCOMMANDS = ("sim.experiment",)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return dispatch("cg-sim",
+                    "Simulated swarms: kinematic Monte Carlo experiments and MuJoCo SITL runs.",
+                    _SUBCOMMANDS, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
