@@ -35,7 +35,8 @@ within a factor 4^(1/8) = 1.19 below lambda_min; the paper only says p << 0."""
 
 def check_exponent(p) -> int:
     """Validate p: a negative integer (as int or integral float); returns it as int."""
-    if isinstance(p, bool) or not np.isscalar(p) or not np.isfinite(p) or float(p) != int(p):
+    if isinstance(p, bool) or not isinstance(p, (int, float, np.integer, np.floating)) \
+            or not np.isfinite(p) or float(p) != int(p):
         raise ValueError(f"p: must be a negative integer, got {p!r}")
     if int(p) >= 0 or int(p) < -256:
         raise ValueError(f"p: must be a negative integer in [-256, -1], got {p!r}")
