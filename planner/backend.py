@@ -59,6 +59,13 @@ class NumpyOps:
         return np.concatenate([np.atleast_1d(p) for p in parts])
 
     @staticmethod
+    def interleave(a, b):
+        """a0, b0, a1, b1, ... for two columns of equal length."""
+        out = np.empty(a.size + b.size)
+        out[0::2], out[1::2] = a, b
+        return out
+
+    @staticmethod
     def matrix(rows):
         """A dense matrix from a nested list of scalars."""
         return np.array([[np.asarray(e, dtype=float).item() for e in r] for r in rows])
@@ -123,6 +130,10 @@ class CasadiOps:
     @staticmethod
     def concat(parts):
         return ca.vertcat(*parts)
+
+    @staticmethod
+    def interleave(a, b):
+        return ca.reshape(ca.horzcat(a, b).T, 2 * a.shape[0], 1)
 
     @staticmethod
     def matrix(rows):

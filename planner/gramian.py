@@ -46,7 +46,7 @@ import numpy as np
 
 from planner.backend import NumpyOps, ops_for
 from planner.model import (D_LOW_M, D_UP_M, KAPPA, SensingRange, propagate_global, rot_z,
-                           sensing_weight, wrap_angle)
+                           sample_columns, sensing_weight, wrap_angle)
 
 __all__ = [
     "coordinate_transform",
@@ -57,6 +57,7 @@ __all__ = [
     "h_tilde_pair",
     "phi_tilde",
     "sample_trajectory",
+    "simpson_weights",
     "pair_information",
     "diagonal_block",
     "observability_block_row",
@@ -116,19 +117,22 @@ def h_tilde_pair(pose_i, pose_j) -> tuple[np.ndarray, np.ndarray]:
     return -np.append(i_p_j, 0.0) / d, -np.append(j_p_i, 0.0) / d
 
 
-def phi_tilde(pose_a, pose_b) -> np.ndarray:
-    """Closed-form Phi~_i(a, b) (transition of eq. 27 from instant b to instant a).
+def phi_tilde(pose_a, pose_b):
+    """Closed-form Phi~_i(a, b) (transition of eq. 27 from instant b to instant a), 4x4.
 
-    ``pose_a``, ``pose_b``: robot i's global poses (x, y, z, yaw) at the two instants.
+    ``pose_a``, ``pose_b``: robot i's global poses (x, y, z, yaw) at the two instants, as
+    sequences of scalars (numpy, or CasADi for the optimizer).
     """
-    pa = np.asarray(pose_a, dtype=float)
-    pb = np.asarray(pose_b, dtype=float)
-    ra_t = rot_z(pa[3]).T
-    phi = np.eye(KAPPA)
-    phi[:3, :3] = ra_t @ rot_z(pb[3])
-    v = ra_t @ (pa[:3] - pb[:3])
-    phi[:3, 3] = (-v[1], v[0], 0.0)            # [e3]x v
-    return phi
+    ops = ops_for(*pose_a, *pose_b)
+    ca_, sa = ops.cos(pose_a[3]), ops.sin(pose_a[3])
+    dyaw = pose_b[3] - pose_a[3]
+    cd, sd = ops.cos(dyaw), ops.sin(dyaw)
+    dx, dy = pose_a[0] - pose_b[0], pose_a[1] - pose_b[1]
+    vx, vy = ca_ * dx + sa * dy, -sa * dx + ca_ * dy      # R_a^T (p_a - p_b), xy
+    return ops.matrix([[cd, -sd, 0.0, -vy],
+                       [sd, cd, 0.0, vx],
+                       [0.0, 0.0, 1.0, 0.0],
+                       [0.0, 0.0, 0.0, 1.0]])
 
 
 # --------------------------------------------------------------------------- sampling
@@ -141,24 +145,27 @@ def sample_trajectory(q0, inputs, dt_s: float, quadrature: str = "simpson"):
         (trapezoid: step ends).
     weights_s : (S,), quadrature weights in s (they sum to K dt).
     """
-    nodes = propagate_global(q0, inputs, dt_s)
-    k_steps, n = inputs.shape[0], nodes.shape[1]
+    q0 = np.asarray(q0, dtype=float)
+    inputs = np.asarray(inputs, dtype=float)
     if quadrature == "trapezoid":
-        w = np.full(k_steps + 1, dt_s)
+        nodes = propagate_global(q0, inputs, dt_s)
+        w = np.full(nodes.shape[0], dt_s)
         w[0] = w[-1] = dt_s / 2.0
         return nodes, w
     if quadrature != "simpson":
         raise ValueError(f"quadrature: expected 'simpson' or 'trapezoid', got {quadrature!r}")
-    half = propagate_global(nodes[:-1].reshape(-1, 4), np.asarray(inputs, float).reshape(1, -1, 4),
-                            dt_s / 2.0)[1].reshape(k_steps, n, 4)
-    poses = np.empty((2 * k_steps + 1, n, 4))
-    poses[0::2] = nodes
-    poses[1::2] = half
+    poses = np.stack([np.stack(sample_columns(tuple(q0[i]), *inputs[:, i].T, dt_s), axis=-1)
+                      for i in range(q0.shape[0])], axis=1)
+    return poses, simpson_weights(inputs.shape[0], dt_s)
+
+
+def simpson_weights(k_steps: int, dt_s):
+    """Composite Simpson weights (2K+1,) in s over K steps of dt_s (step ends and midpoints)."""
     w = np.empty(2 * k_steps + 1)
-    w[0::2] = 2.0 * dt_s / 6.0
-    w[1::2] = 4.0 * dt_s / 6.0
-    w[0] = w[-1] = dt_s / 6.0
-    return poses, w
+    w[0::2] = 2.0 / 6.0
+    w[1::2] = 4.0 / 6.0
+    w[0] = w[-1] = 1.0 / 6.0
+    return w * dt_s
 
 
 # --------------------------------------------------------------------------- kernels

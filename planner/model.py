@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.backend import NumpyOps, ops_for
+from planner.backend import ops_for
 
 __all__ = [
     "KAPPA",
@@ -33,6 +33,7 @@ __all__ = [
     "zoh_body_displacement",
     "propagate_columns",
     "propagate_global",
+    "sample_columns",
     "global_rate",
     "leader_frame_state",
     "global_from_leader_frame",
@@ -144,6 +145,22 @@ def propagate_columns(pose0, vx, vy, vz, yaw_rate, dt_s):
     zs = ops.concat([z0, z0 + ops.cumsum(dbz)])
     yaws = ops.concat([yaw0, yaw_end])
     return xs, ys, zs, yaws
+
+
+def sample_columns(pose0, vx, vy, vz, yaw_rate, dt_s):
+    """Poses at step ends and step midpoints (2K+1 samples, in time order), exact ZOH.
+
+    The quadrature nodes of composite Simpson (see planner.gramian).  Same arguments and
+    backends as :func:`propagate_columns`.
+    """
+    ops = ops_for(vx, vy, vz, yaw_rate, *pose0)
+    xs, ys, zs, yaws = propagate_columns(pose0, vx, vy, vz, yaw_rate, dt_s)
+    hx, hy, hz = zoh_body_displacement(vx, vy, vz, yaw_rate, dt_s / 2.0)
+    c, s = ops.cos(yaws[:-1]), ops.sin(yaws[:-1])
+    mids = (xs[:-1] + c * hx - s * hy, ys[:-1] + s * hx + c * hy, zs[:-1] + hz,
+            yaws[:-1] + yaw_rate * (dt_s / 2.0))
+    return tuple(ops.concat([ops.interleave(node[:-1], mid), node[-1]])
+                 for node, mid in zip((xs, ys, zs, yaws), mids))
 
 
 def _check_array(name: str, value, shape_tail: tuple[int, ...], ndim: int) -> np.ndarray:
