@@ -40,7 +40,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Generic, TypeVar
 
@@ -74,6 +74,7 @@ __all__ = [
     "Setpoint",
     "SetpointSource",
     "SetpointStreamer",
+    "velocity_setpoint_message",
 ]
 
 T = TypeVar("T")
@@ -361,6 +362,26 @@ class _Slot:
         return Reading(self.value, max(now - self.stamp, 0.0))
 
 
+def velocity_setpoint_message(time_boot_ms: int, target_system: int, target_component: int,
+                              vel_body_flu_m_s, yaw_rate_flu_rad_s: float):
+    """Build the body-velocity setpoint (pure; no I/O).
+
+    SET_POSITION_TARGET_LOCAL_NED with frame 8 (BODY_NED: velocity rotated by yaw only, z
+    down) and type_mask 1479 (velocity + yaw rate only): accepted by PX4 and ArduCopter
+    alike, and what MAVSDK's VelocityBodyYawspeed sends.  FLU inputs are flipped to FRD and
+    the counter-clockwise yaw rate to clockwise here, and nowhere else.
+    """
+    v_frd = frames.flu_to_frd(vel_body_flu_m_s)
+    if v_frd.shape != (3,):
+        raise ValueError(f"vel_body_flu_m_s: need shape (3,), got {v_frd.shape}")
+    w_frd = float(frames.yaw_rate_flu_to_frd(yaw_rate_flu_rad_s))
+    return mavlink2.MAVLink_set_position_target_local_ned_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component,
+        protocol.FRAME_BODY_NED, protocol.MASK_VELOCITY_YAW_RATE,
+        0.0, 0.0, 0.0, float(v_frd[0]), float(v_frd[1]), float(v_frd[2]),
+        0.0, 0.0, 0.0, 0.0, w_frd)
+
+
 # --- the link ------------------------------------------------------------------------------
 class VehicleLink:
     """A MAVLink connection to one vehicle (see the module docstring for the API).
@@ -508,14 +529,9 @@ class VehicleLink:
         yaw_rate_flu_rad_s : float
             Yaw rate, counter-clockwise positive, rad/s.
         """
-        v_frd = frames.flu_to_frd(vel_body_flu_m_s)
-        w_frd = float(frames.yaw_rate_flu_to_frd(yaw_rate_flu_rad_s))
-        msg = mavlink2.MAVLink_set_position_target_local_ned_message(
+        self.send_message(velocity_setpoint_message(
             self.time_boot_ms(), self.config.target_system, self._target_component or 1,
-            protocol.FRAME_BODY_NED, protocol.MASK_VELOCITY_YAW_RATE,
-            0.0, 0.0, 0.0, float(v_frd[0]), float(v_frd[1]), float(v_frd[2]),
-            0.0, 0.0, 0.0, 0.0, w_frd)
-        self.send_message(msg)
+            vel_body_flu_m_s, yaw_rate_flu_rad_s))
 
     def _heartbeat_loop(self) -> None:
         period = 1.0 / self.config.heartbeat_hz
