@@ -225,7 +225,7 @@ class SetpointInspector:
             veh.anomalies[kind] = _AnomalyAcc(severity, 1, t_rel, detail)
         else:
             acc.count += 1
-            if list(Severity).index(severity) > list(Severity).index(acc.severity):
+            if list(Severity).index(severity) >= list(Severity).index(acc.severity):
                 acc.severity = severity
                 acc.detail = detail
 
