@@ -106,7 +106,8 @@ def mix_with_saturation(collective_n: float, torque_flu_nm, alloc_inv_rows,
     ``alloc_inv_rows`` is the inverse allocation matrix as 4 rows (one per motor) of
     (per-newton collective, per-N-m roll, pitch, yaw) coefficients.
 
-    Priority: roll/pitch torque, then collective thrust, then yaw torque.
+    A wrench the motors can realise is realised exactly.  Otherwise the priority is
+    roll/pitch torque, then collective thrust, then yaw torque:
     1. The collective is clamped to [4 lo, 4 hi].
     2. Roll/pitch are added; if a motor leaves the range the whole set is shifted (the
        collective gives way); if the spread itself exceeds hi - lo the roll/pitch part is
@@ -115,11 +116,14 @@ def mix_with_saturation(collective_n: float, torque_flu_nm, alloc_inv_rows,
 
     Returns (thrusts as a list of 4 floats, saturated).
     """
+    tx, ty, tz = torque_flu_nm
+    exact = [r[0] * collective_n + r[1] * tx + r[2] * ty + r[3] * tz for r in alloc_inv_rows]
+    if min(exact) >= lo_n and max(exact) <= hi_n:
+        return exact, False
     saturated = False
     total = min(max(collective_n, 4.0 * lo_n), 4.0 * hi_n)
     if total != collective_n:
         saturated = True
-    tx, ty, tz = torque_flu_nm
     d_rp = [r[1] * tx + r[2] * ty for r in alloc_inv_rows]
     spread = max(d_rp) - min(d_rp)
     span = hi_n - lo_n

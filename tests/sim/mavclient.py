@@ -70,3 +70,54 @@ class ScriptedClient:
     def heartbeat(self) -> None:
         self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                 0, 0, mavlink.MAV_STATE_ACTIVE)
+
+
+class Lockstep:
+    """World + autopilots + one scripted client, advanced together in simulation time.
+
+    Each physics step: every autopilot steps at the current sim time (reads packets,
+    controls, sends telemetry), the client reads what arrived and may send, then the world
+    advances.  No wall-clock sleeps anywhere.
+    """
+
+    def __init__(self, world, autopilots, client: ScriptedClient) -> None:
+        self.world = world
+        self.autopilots = list(autopilots)
+        self.client = client
+        self.last_setpoint_sent_s: float | None = None
+
+    def run(self, duration_s: float, on_step=None) -> None:
+        """Advance ``duration_s``; ``on_step(k, time_s)`` is called after the client polled."""
+        n = int(round(duration_s / self.world.timestep_s))
+        for k in range(n):
+            t = self.world.time_s
+            for ap in self.autopilots:
+                ap.step(t)
+            self.client.poll()
+            if on_step is not None:
+                on_step(k, t)
+            self.world.step()
+
+    def stream(self, duration_s: float, target: int, setpoint_frd, rate_hz: float = 20.0,
+               on_step=None, **kwargs) -> None:
+        """Advance while streaming a body-frame velocity setpoint (vx, vy, vz, yaw_rate in
+        MAV_FRAME_BODY_NED / FRD convention) at ``rate_hz``."""
+        every = max(1, int(round(1.0 / (rate_hz * self.world.timestep_s))))
+
+        def step(k, t):
+            if k % every == 0:
+                self.client.velocity_body(target, int(t * 1000), *setpoint_frd, **kwargs)
+                self.last_setpoint_sent_s = t
+            if on_step is not None:
+                on_step(k, t)
+
+        self.run(duration_s, step)
+
+    def until(self, predicate, timeout_s: float) -> bool:
+        """Advance until ``predicate()`` holds (checked every step) or ``timeout_s``."""
+        n = int(round(timeout_s / self.world.timestep_s))
+        for _ in range(n):
+            if predicate():
+                return True
+            self.run(self.world.timestep_s)
+        return predicate()
