@@ -173,6 +173,8 @@ class Inbox:
     def _reject(self, kind: Kind, reason: Reason, key: str, detail: str) -> None:
         with self._cond:
             self._counters[f"{kind.value}.rejected.{reason.value}"] += 1
+            self._version += 1
+            self._cond.notify_all()
             first = (kind, reason) not in self._warned
             self._warned.add((kind, reason))
         # First of each (kind, reason) at WARNING, the rest at DEBUG: a flood cannot spam logs.
@@ -184,8 +186,7 @@ class Inbox:
             cb(arg)
         except Exception:
             _log.exception("peer bus callback %r failed", cb)
-            with self._cond:
-                self._counters["callback_errors"] += 1
+            self.count("callback_errors")
 
     # ------------------------------------------------------------------ presence
     def presence(self, vehicle_id: int, alive: bool) -> None:
@@ -215,8 +216,11 @@ class Inbox:
             self._call(cb, vehicle_id)
 
     def count(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to counter ``name`` (wakes :meth:`wait_until`)."""
         with self._cond:
             self._counters[name] += n
+            self._version += 1
+            self._cond.notify_all()
 
     # ------------------------------------------------------------------ reading
     def latest(self, kind: Kind, sender: int = 0) -> Message | None:
@@ -249,8 +253,8 @@ class Inbox:
             return frozenset(self._alive)
 
     def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
-        """Block until ``predicate()`` is true (re-evaluated after every accepted message or
-        presence change) or ``timeout_s`` elapses; return the predicate's last value."""
+        """Block until ``predicate()`` is true (re-evaluated after every accepted or rejected
+        message, counter change and presence change) or ``timeout_s`` elapses; return the predicate's last value."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
@@ -387,7 +391,7 @@ class PeerBus:
     def _make_handler(self, kind: Kind) -> Callable[[zenoh.Sample], None]:
         def handler(sample: zenoh.Sample) -> None:
             try:
-                if sample.kind is not zenoh.SampleKind.PUT:
+                if sample.kind != zenoh.SampleKind.PUT:
                     self.inbox.count(f"{kind.value}.ignored_delete")
                     return
                 payload = sample.payload.to_bytes()
@@ -407,7 +411,7 @@ class PeerBus:
                 self.inbox.count("alive.rejected.bad_key")
                 _log.debug("liveliness token with bad key %s", key)
                 return
-            self.inbox.presence(vid, sample.kind is zenoh.SampleKind.PUT)
+            self.inbox.presence(vid, sample.kind == zenoh.SampleKind.PUT)
         except Exception:
             _log.exception("liveliness handler failed")
             self.inbox.count("alive.rejected.internal_error")

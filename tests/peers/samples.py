@@ -36,7 +36,7 @@ def rng(measurer_id: int = 2, peer_id: int = 3, t_s: float = 10.0) -> Range:
 def status(vehicle_id: int = 2, t_s: float = 10.0) -> Status:
     return Status(vehicle_id=vehicle_id, t_s=t_s, mode=Mode.RUNNING,
                   health=Health.RANGES | Health.SOLVER, last_solve_duration_s=0.031,
-                  neighbour_ids=(1, 3), counters={"plan.accepted": 12, "solves_failed": 0})
+                  neighbour_ids=tuple(i for i in (1, 3, 4) if i != vehicle_id), counters={"plan.accepted": 12, "solves_failed": 0})
 
 
 def clock(step: int = 1, t_s: float = 0.01) -> Clock:
