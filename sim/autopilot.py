@@ -21,7 +21,8 @@ socket and behaves, on the wire, like PX4 SITL's onboard/API link:
   ignored and counted in :attr:`stats`;
 * telemetry at rates in *simulation* time: HEARTBEAT, SYS_STATUS, ATTITUDE,
   LOCAL_POSITION_NED, ODOMETRY (#331: pose in local NED, velocity and rates in BODY_FRD),
-  EXTENDED_SYS_STATE (landed state), POSITION_TARGET_LOCAL_NED (echo, in OFFBOARD).
+  EXTENDED_SYS_STATE (landed state), GLOBAL_POSITION_INT, HOME_POSITION,
+  POSITION_TARGET_LOCAL_NED (echo, in OFFBOARD).
 
 Local frame: like PX4, LOCAL_POSITION_NED and ODOMETRY are in a NED frame whose origin is
 the vehicle's position when the autopilot starts (its "home"), axes north-east-down
@@ -34,8 +35,10 @@ every ``control_period_s`` and sends the telemetry that is due.  A run is theref
 as the CPU allows and is reproducible for a given order of incoming packets.
 
 Deviations from PX4 worth knowing (all documented in docs/sim.md):
-* NAV_TAKEOFF param7 is the altitude *above home* (PX4 reads it as AMSL); NaN means the
-  default MIS_TAKEOFF_ALT (2.5 m).
+* There is no GPS: GLOBAL_POSITION_INT and HOME_POSITION report the local position
+  around a fixed geodetic home (PX4 SITL's default, 488 m AMSL).  NAV_TAKEOFF's param7 is
+  AMSL as in PX4 (so home_amsl_m + 2 means 2 m above home; NaN means MIS_TAKEOFF_ALT);
+  an altitude not above home is DENIED.
 * Body-frame (frame 8) velocity setpoints are rotated into the world continuously by the
   integrated yaw setpoint, with the matching centripetal acceleration fed forward; PX4
   rotates once at reception by the current yaw.  Both agree at reception instants.
@@ -83,6 +86,7 @@ PX4_SITL_REMOTE_PORT_BASE = 14540
 """... and sends to 14540 + k, where the onboard computer / MAVSDK listens."""
 
 _MAV_COMP_ID_AUTOPILOT1 = 1
+_EARTH_RADIUS_M = 6_371_000.0
 _FORCE_DISARM_MAGIC = 21196
 
 
@@ -192,8 +196,16 @@ class AutopilotConfig:
     the landing descent it is 1 - K_vel_z * land_speed / g ~ 0.71 weight."""
     land_detect_time_s: float = 0.3
 
+    home_lat_deg: float = 47.397742
+    home_lon_deg: float = 8.545594
+    home_amsl_m: float = 488.0
+    """Geodetic home reported in GLOBAL_POSITION_INT / HOME_POSITION (PX4 SITL's default
+    home); the local NED origin maps to it by a flat-earth approximation."""
+
     heartbeat_hz: float = 1.0
     sys_status_hz: float = 1.0
+    global_position_hz: float = 5.0
+    home_position_hz: float = 0.5
     attitude_hz: float = 50.0
     local_position_hz: float = 30.0
     odometry_hz: float = 50.0
@@ -212,6 +224,10 @@ class AutopilotConfig:
                 raise ValueError(f"{name} must be None or a port number in [0, 65535], got {v!r}")
         if self.remote_port == 0:
             raise ValueError("remote_port cannot be 0")
+        if not (math.isfinite(self.home_lat_deg) and abs(self.home_lat_deg) < 89.0
+                and math.isfinite(self.home_lon_deg) and abs(self.home_lon_deg) <= 180.0
+                and math.isfinite(self.home_amsl_m)):
+            raise ValueError("home_lat_deg / home_lon_deg / home_amsl_m out of range")
         positive = ("control_period_s", "offboard_loss_timeout_s", "offboard_min_rate_hz",
                     "takeoff_altitude_m", "takeoff_speed_m_s", "land_speed_m_s",
                     "in_air_height_m", "land_detect_speed_m_s", "land_detect_thrust_fraction",
@@ -222,7 +238,8 @@ class AutopilotConfig:
                 raise ValueError(f"{name} must be positive, got {v!r}")
         for name in ("offboard_stream_required_s", "disarm_after_land_s", "heartbeat_hz",
                      "sys_status_hz", "attitude_hz", "local_position_hz", "odometry_hz",
-                     "extended_sys_state_hz", "position_target_hz"):
+                     "extended_sys_state_hz", "position_target_hz", "global_position_hz",
+                     "home_position_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0 (0 disables a stream), got {v!r}")
@@ -311,6 +328,11 @@ def _quaternion_wxyz(r: np.ndarray) -> list[float]:
     if q[0] < 0.0:
         q = [-x for x in q]
     return [float(x) for x in q]
+
+
+def _cm_s(v_m_s: float) -> int:
+    """m/s -> cm/s clamped to int16, GLOBAL_POSITION_INT's velocity unit."""
+    return max(-32768, min(32767, int(round(v_m_s * 100.0))))
 
 
 def _euler_zyx(r: np.ndarray) -> tuple[float, float, float]:
@@ -633,15 +655,23 @@ class Px4LikeAutopilot:
         return self._request_mode(mode)
 
     def _cmd_takeoff(self, msg) -> int:
-        alt = msg.param7
-        if math.isnan(alt):
-            alt = self.config.takeoff_altitude_m
-        if not (math.isfinite(alt) and alt > 0.0):
+        """PX4 semantics: param7 is the altitude above mean sea level (home is at
+        ``home_amsl_m``); NaN takes off to MIS_TAKEOFF_ALT above home."""
+        alt_amsl = msg.param7
+        if math.isnan(alt_amsl):
+            rel = self.config.takeoff_altitude_m
+        elif math.isfinite(alt_amsl):
+            rel = alt_amsl - self.config.home_amsl_m
+        else:
+            return mavlink.MAV_RESULT_DENIED
+        if rel < self.config.in_air_height_m:
+            self._statustext(mavlink.MAV_SEVERITY_CRITICAL,
+                             f"Takeoff denied: {alt_amsl:.1f} m AMSL is not above home")
             return mavlink.MAV_RESULT_DENIED
         if not self._armed:
             self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed")
             return mavlink.MAV_RESULT_DENIED
-        self._enter_takeoff(alt)
+        self._enter_takeoff(rel)
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_land(self, msg) -> int:
@@ -859,6 +889,8 @@ class Px4LikeAutopilot:
             mavlink.MAVLINK_MSG_ID_ODOMETRY: c.odometry_hz,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: c.extended_sys_state_hz,
             mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: c.position_target_hz,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: c.global_position_hz,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: c.home_position_hz,
         }
 
     def _send_due_telemetry(self) -> None:
@@ -917,6 +949,10 @@ class Px4LikeAutopilot:
                        | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
                        | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
             mav.sys_status_send(sensors, sensors, sensors, 0, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
+        elif msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            self._send_global_position(st)
+        elif msg_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            self._send_home_position()
         elif msg_id == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
             out = self._last_output
             if self._mode != FlightMode.OFFBOARD or out is None:
@@ -926,6 +962,30 @@ class Px4LikeAutopilot:
             mav.position_target_local_ned_send(self._time_boot_ms(), mavlink.MAV_FRAME_LOCAL_NED, mask,
                                                0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0,
                                                float(yaw_enu_to_ned(out.yaw_sp_rad)), 0.0)
+
+    def _geodetic(self, north_m: float, east_m: float) -> tuple[int, int]:
+        """lat, lon in degE7 of a local NED offset from home (flat earth, R = 6371 km:
+        metre-level accuracy over a few km, all a SITL field needs)."""
+        c = self.config
+        lat = c.home_lat_deg + math.degrees(north_m / _EARTH_RADIUS_M)
+        lon = c.home_lon_deg + math.degrees(east_m / (_EARTH_RADIUS_M * math.cos(math.radians(c.home_lat_deg))))
+        return int(round(lat * 1e7)), int(round(lon * 1e7))
+
+    def _send_global_position(self, st: VehicleState) -> None:
+        n, e, d = enu_to_ned(st.position_enu_m - self._home_enu_m).tolist()
+        vn, ve, vd = enu_to_ned(st.velocity_enu_m_s).tolist()
+        lat, lon = self._geodetic(n, e)
+        amsl = self.config.home_amsl_m - d
+        hdg = math.degrees(float(yaw_enu_to_ned(st.yaw_rad))) % 360.0
+        self._mav.global_position_int_send(
+            self._time_boot_ms(), lat, lon, int(round(amsl * 1000)), int(round(-d * 1000)),
+            _cm_s(vn), _cm_s(ve), _cm_s(vd), int(hdg * 100) % 36000)
+
+    def _send_home_position(self) -> None:
+        lat, lon = self._geodetic(0.0, 0.0)
+        self._mav.home_position_send(lat, lon, int(round(self.config.home_amsl_m * 1000)),
+                                     0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                     int(round((self._now_s - self._boot_time_s) * 1e6)))
 
     def _send_autopilot_version(self) -> None:
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2

@@ -67,7 +67,12 @@ def _command(ls: Lockstep, command: int, *params: float):
 def _connect_arm_takeoff(ls: Lockstep) -> None:
     assert ls.until(lambda: "HEARTBEAT" in ls.client.last, 1.5)
     assert _command(ls, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
-    ack = _command(ls, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, TAKEOFF_ALT_M)
+    # PX4 reads param7 as AMSL: home altitude from GLOBAL_POSITION_INT (alt - relative_alt)
+    assert ls.until(lambda: "GLOBAL_POSITION_INT" in ls.client.last, 1.0)
+    gpos = ls.client.last["GLOBAL_POSITION_INT"]
+    home_amsl_m = (gpos.alt - gpos.relative_alt) / 1000.0
+    ack = _command(ls, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
+                   home_amsl_m + TAKEOFF_ALT_M)
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED
     ls.run(4.0)
     assert ls.client.last["HEARTBEAT"].custom_mode == HOLD  # PX4 loiters after takeoff
@@ -285,3 +290,23 @@ def test_disarm_in_flight_is_denied_unless_forced(sitl):
     assert ap.armed
     assert _command(ls, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196).result == mavlink.MAV_RESULT_ACCEPTED
     assert not ap.armed
+
+
+def test_takeoff_altitude_is_amsl_like_px4(sitl):
+    ls, ap = sitl
+    assert ls.until(lambda: "HEARTBEAT" in ls.client.last, 1.5)
+    takeoff = mavlink.MAV_CMD_NAV_TAKEOFF
+    nan = math.nan
+    # disarmed: denied
+    assert _command(ls, takeoff, 0, 0, 0, nan, nan, nan, nan).result == mavlink.MAV_RESULT_DENIED
+    assert _command(ls, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
+    # a relative altitude (2 m) is far below home (488 m AMSL): denied, not a dive
+    assert _command(ls, takeoff, 0, 0, 0, nan, nan, nan, 2.0).result == mavlink.MAV_RESULT_DENIED
+    assert ap.mode == FlightMode.HOLD
+    # NaN: MIS_TAKEOFF_ALT (2.5 m) above home
+    assert _command(ls, takeoff, 0, 0, 0, nan, nan, nan, nan).result == mavlink.MAV_RESULT_ACCEPTED
+    assert ls.until(lambda: ap.mode == FlightMode.HOLD, 6.0)
+    assert abs(ls.world.position_enu_m(0)[2] - ap.home_enu_m[2] - 2.5) < 0.15
+    ls.run(2.1)
+    home = ls.client.last["HOME_POSITION"]
+    assert home.altitude == 488_000
