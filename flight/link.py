@@ -820,7 +820,10 @@ class VehicleLink:
         """Hand control to the setpoint stream in the order the autopilot requires.
 
         PX4: the streamer must already stream (it is started here if idle and this call
-        waits out ``offboard_warmup_s``), then OFFBOARD, then arm.  ArduPilot: GUIDED, then
+        waits out ``offboard_warmup_s``), then OFFBOARD, then arm.  Until the planner's
+        first fresh command, the stream sends zero velocity for the duration of the
+        hand-over (:meth:`SetpointStreamer.hold_zero`), then brakes and stops if the planner
+        never speaks.  ArduPilot: GUIDED, then
         arm (ArduCopter then needs :meth:`takeoff` before velocity setpoints move it).
 
         Returns
@@ -833,6 +836,12 @@ class VehicleLink:
         mode = protocol.EXTERNAL_CONTROL_MODE.get(flavour)
         if mode is None:
             raise ValueError("engage_offboard: autopilot flavour unknown; call wait_heartbeat()")
+        cfg = self.config
+        # zero velocity while PX4 warms up and both commands are answered (worst case: every
+        # attempt times out), plus one deadline for the planner to take over
+        streamer.hold_zero(cfg.offboard_warmup_s
+                           + 2 * (cfg.command_retries + 1) * cfg.ack_timeout_s
+                           + streamer.config.deadline_s)
         if flavour is Autopilot.PX4:
             if not streamer.is_streaming:
                 streamer.start()
@@ -1013,6 +1022,7 @@ class SetpointStreamer:
         self._thread: threading.Thread | None = None
         self._streaming_since: float | None = None
         self._brake_started: float | None = None
+        self._hold_zero_until = -math.inf
         self.sent_count = 0
         self.zero_sent_count = 0
 
@@ -1055,6 +1065,19 @@ class SetpointStreamer:
             raise ValueError(f"stamp_s {stamp_s} is ahead of the link clock "
                              f"({self.link.clock():.3f}); planner and link clocks differ?")
         return self.source.update(vel_body_flu_m_s, yaw_rate_flu_rad_s, stamp_s)
+
+    def hold_zero(self, duration_s: float) -> None:
+        """Send zero velocity (not brake) while the source is stale for ``duration_s``.
+
+        For the hand-over window only (PX4's warm-up before OFFBOARD, the mode and arm
+        commands): the stream must flow before the planner has anything to say.  A fresh
+        planner command always wins; when the window ends a stale source brakes and stops
+        as usual.
+        """
+        d = float(duration_s)
+        if not (math.isfinite(d) and d >= 0):
+            raise ValueError(f"duration_s must be >= 0, got {duration_s}")
+        self._hold_zero_until = self.link.clock() + d
 
     def start(self) -> None:
         """Start (or restart after a stale stop) streaming.
@@ -1105,6 +1128,9 @@ class SetpointStreamer:
             self._brake_started = None
             self._set_status(StreamStatus.STREAMING)
             return sp
+        if now < self._hold_zero_until and self._brake_started is None:
+            self._set_status(StreamStatus.STREAMING)
+            return Setpoint(ZERO_VELOCITY, 0.0, now)
         if self._brake_started is None:
             self._brake_started = now
             age = math.inf if sp is None else now - sp.stamp_s

@@ -152,3 +152,16 @@ def test_dead_planner_real_time_timeline(make_pair):
     assert min(zero) > max(nonzero)
     assert max(zero) <= t0 + cfg.deadline_s + cfg.brake_s + slack
     assert s.zero_sent_count == len(zero)
+
+
+def test_hold_zero_bridges_the_hand_over_then_brakes():
+    s = _unconnected_streamer(deadline_s=0.5, brake_s=0.5)   # its link clock reads 0.0
+    s.hold_zero(2.0)                                          # until t = 2.0
+    assert s.step(1.0).vel_body_flu_m_s == (0.0, 0.0, 0.0)
+    assert s.status is StreamStatus.STREAMING                 # not braking: hand-over
+    s.source.update((0.2, 0.0, 0.0), 0.0, stamp_s=1.5)        # the planner speaks: it wins
+    assert s.step(1.6).vel_body_flu_m_s == (0.2, 0.0, 0.0)
+    assert s.step(2.05).vel_body_flu_m_s == (0.0, 0.0, 0.0)   # stale, hold over: brake
+    assert s.status is StreamStatus.BRAKING
+    assert s.step(2.54).vel_body_flu_m_s == (0.0, 0.0, 0.0)   # 0.49 s into the brake
+    assert s.step(2.56) is None
