@@ -1,0 +1,1017 @@
+"""Range-only EKFs for the leader-frame relative poses (paper Sections II-A, II-C, IV-A, Remark 1).
+
+Two filters over the leader-frame state of eq. (2), ``x_i = (1p_i, 1psi_i)`` (m, rad; frames
+and units as in :mod:`planner.model`):
+
+* :class:`CentralizedEKF` -- one EKF over the whole ``x = (x_2, ..., x_N)`` (shape
+  ``(N-1)*4``), fed with every range of the group: the reference the decentralized filter is
+  compared with, and the estimator behind the centralized planning baseline;
+* :class:`DecentralizedEKF` -- the EKF of one follower ``i`` over its own ``x_i`` (4 states),
+  fed with every range that involves ``i`` (its own ``d_ij`` and the ``d_ji`` it receives),
+  using the neighbours' broadcast estimates ``x_hat_j`` and covariance blocks ``P_j``.  The
+  neighbour's uncertainty is *considered* (added to the measurement covariance as
+  ``H_j P_j H_j^T``, correlated between the measurements of one step that share the same
+  neighbour), consistently with the block-diagonal approximation of eq. (17).
+
+The leader (array index 0, robot 1 of the paper) has no state: it sits at the origin of its
+own frame.  Robot indices are 0-based array indices everywhere; the state of array robot
+``k >= 1`` is ``x[k-1]``.
+
+Conventions (``docs/estimation.md`` has the long form):
+
+* sampling period ``Ts`` (default 0.05 s); inputs are zero-order hold over each period and the
+  prediction is the exact step :func:`planner.model.leader_frame_step`;
+* one range measurement ``d_ij = ||p_j - p_i|| + nu``, ``nu ~ N(0, r)``: ``r`` is the discrete
+  variance of one sample (default ``0.3 * Ts`` m^2, the paper's value read as a discrete
+  variance); the continuous intensity that the Gramian uses is ``R = r * Ts`` (m^2 s);
+* process noise: white relative-velocity noise of intensity ``q_vel_m2_s`` (per position axis)
+  and yaw-rate noise ``q_yaw_rad2_s``; ``Q = diag(q_vel, q_vel, q_vel, q_yaw) * Ts`` per robot.
+
+Consistency.  A plain EKF started from the paper's ``P0`` (0.63 m, 0.55 rad standard
+deviations) is over-confident (the Jacobians are taken far from the truth while ``P`` is
+still large).  The filters here use (i) an iterated (Gauss-Newton) update of all the ranges of
+one step at once, and (ii) an inflation of the range variance that starts at
+``initial_inflation`` and decays linearly to 1 over ``inflation_time_s``.  The measured NEES
+is in ``docs/estimation.md`` and pinned by ``tests/unit/test_estimation.py``.
+
+Robustness.  Every measurement gets an :class:`UpdateStatus`; rejected ones leave the filter
+unchanged and are counted.  Non-finite, negative and beyond-``Du`` ranges are rejected;
+innovations whose squared Mahalanobis distance exceeds ``gate_sigma**2`` are gated; a
+measurement stamped older than the filter time (by more than ``time_tolerance_s``) is *stale*
+and dropped (no retrodiction: ``P`` is never touched by it); one stamped in the future is
+dropped as well (predict first).  ``P`` is updated in Joseph form, symmetrized, and an update
+that would leave it non-finite or not positive definite is refused.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from planner.model import D_UP_M, KAPPA, leader_frame_step, rot_z, wrap_angle, zoh_body_displacement
+
+__all__ = [
+    "EstimationConfig",
+    "UpdateStatus",
+    "UpdateResult",
+    "RangeMeasurement",
+    "predict",
+    "predict_robot",
+    "predict_group",
+    "range_jacobians",
+    "ZohGroupStep",
+    "group_step",
+    "pair_selection",
+    "group_ranges",
+    "innovation_gate",
+    "joseph_update",
+    "iterated_update",
+    "is_spd",
+    "batch_map",
+    "nees",
+    "DecentralizedEKF",
+    "CentralizedEKF",
+]
+
+_MIN_RANGE_M = 1e-6  # predicted ranges below this give no usable Jacobian
+
+
+# --------------------------------------------------------------------------------------
+# configuration and results
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EstimationConfig:
+    """Parameters of both EKFs (defaults: the paper's Section VI values where it gives them).
+
+    Attributes
+    ----------
+    ts_s : sampling period Ts of the EKF, s (the paper does not give it; 0.05 s = 20 Hz).
+    range_var_m2 : discrete variance r of one range sample, m^2; ``None`` = the paper's
+        ``0.3 * Ts`` (use ``0.1 * Ts`` for its 8-robot case).  The Gramian's continuous
+        intensity is :attr:`range_intensity_m2_s` = ``r * Ts``.
+    p0_diag : initial covariance per follower (x, y, z in m^2, yaw in rad^2), the paper's
+        ``diag(0.4, 0.4, 0.4, 0.3)``.
+    d_up_m : maximum sensing range Du, m; a measured range above it is rejected.
+    gate_sigma : Mahalanobis gate on each scalar innovation, in standard deviations
+        (``nu^2 / S > gate_sigma^2`` is gated; 4 sigma = chi-square 1 dof at 99.994 %);
+        ``None`` disables gating.
+    n_iterations : Gauss-Newton iterations of the iterated update (1 = plain EKF update).
+    initial_inflation : factor on r at the filter's start time, decaying linearly to 1 over
+        ``inflation_time_s`` (1.0 disables it).
+    inflation_time_s : duration of the inflation, s.
+    q_vel_m2_s : intensity of the relative-velocity process noise per position axis, m^2/s.
+    q_yaw_rad2_s : intensity of the relative yaw-rate process noise, rad^2/s.
+    neighbor_cov_scale : factor on the neighbour covariance ``P_j`` considered by the
+        decentralized filter (>= 1; > 1 accounts for the neglected cross-correlations).
+    time_tolerance_s : a measurement stamped within this of the filter time is applied at the
+        filter time; older ones are stale, newer ones are "future"; ``None`` = ``Ts / 2``.
+    max_neighbor_age_s : a neighbour estimate stamped more than this before the filter time is
+        stale; ``None`` = ``Ts / 2`` (the neighbour must broadcast its estimate of the same
+        step).
+    batch_times_s : times after the filter start (s) at which the filter re-solves the whole
+        history since its start as one maximum-a-posteriori problem (:func:`batch_map`,
+        Gauss-Newton / Levenberg-Marquardt on x(t0) through the exact dynamics) and restarts
+        from the MAP trajectory's end with the covariance recursed along that trajectory; the
+        history is dropped after the last one.  ``()`` disables it (plain iterated EKF).
+    batch_max_iterations : Levenberg-Marquardt iterations of one batch solve.
+    """
+
+    ts_s: float = 0.05
+    range_var_m2: float | None = None
+    p0_diag: tuple[float, float, float, float] = (0.4, 0.4, 0.4, 0.3)
+    d_up_m: float = D_UP_M
+    gate_sigma: float | None = 4.0
+    n_iterations: int = 5
+    initial_inflation: float = 4.0
+    inflation_time_s: float = 2.0
+    q_vel_m2_s: float = 1e-4
+    q_yaw_rad2_s: float = 1e-5
+    neighbor_cov_scale: float = 1.0
+    time_tolerance_s: float | None = None
+    max_neighbor_age_s: float | None = None
+    batch_times_s: tuple[float, ...] = (1.0, 2.0, 4.0, 8.0)
+    batch_max_iterations: int = 20
+
+    def __post_init__(self) -> None:
+        def _pos(name, v, allow_zero=False):
+            if not (isinstance(v, (int, float)) and math.isfinite(v)
+                    and (v >= 0 if allow_zero else v > 0)):
+                raise ValueError(f"EstimationConfig.{name}: must be finite and "
+                                 f"{'>= 0' if allow_zero else '> 0'}, got {v!r}")
+        _pos("ts_s", self.ts_s)
+        if self.range_var_m2 is not None:
+            _pos("range_var_m2", self.range_var_m2)
+        if len(self.p0_diag) != KAPPA:
+            raise ValueError(f"EstimationConfig.p0_diag: need {KAPPA} entries, got {self.p0_diag!r}")
+        for v in self.p0_diag:
+            _pos("p0_diag", v)
+        if not (self.d_up_m > 0):  # inf allowed: "fully connected" runs
+            raise ValueError(f"EstimationConfig.d_up_m: must be > 0, got {self.d_up_m!r}")
+        if self.gate_sigma is not None:
+            _pos("gate_sigma", self.gate_sigma)
+        if not (isinstance(self.n_iterations, int) and self.n_iterations >= 1):
+            raise ValueError(f"EstimationConfig.n_iterations: must be an int >= 1, got {self.n_iterations!r}")
+        _pos("initial_inflation", self.initial_inflation)
+        if self.initial_inflation < 1.0:
+            raise ValueError("EstimationConfig.initial_inflation: must be >= 1")
+        _pos("inflation_time_s", self.inflation_time_s, allow_zero=True)
+        _pos("q_vel_m2_s", self.q_vel_m2_s, allow_zero=True)
+        _pos("q_yaw_rad2_s", self.q_yaw_rad2_s, allow_zero=True)
+        _pos("neighbor_cov_scale", self.neighbor_cov_scale)
+        if self.neighbor_cov_scale < 1.0:
+            raise ValueError("EstimationConfig.neighbor_cov_scale: must be >= 1")
+        if self.time_tolerance_s is not None:
+            _pos("time_tolerance_s", self.time_tolerance_s, allow_zero=True)
+        if self.max_neighbor_age_s is not None:
+            _pos("max_neighbor_age_s", self.max_neighbor_age_s, allow_zero=True)
+        times = tuple(self.batch_times_s)
+        for v in times:
+            _pos("batch_times_s", v)
+        if list(times) != sorted(set(times)):
+            raise ValueError("EstimationConfig.batch_times_s: must be strictly increasing")
+        if not (isinstance(self.batch_max_iterations, int) and self.batch_max_iterations >= 1):
+            raise ValueError("EstimationConfig.batch_max_iterations: must be an int >= 1")
+
+    @property
+    def r_m2(self) -> float:
+        """Discrete variance r of one range sample, m^2."""
+        return 0.3 * self.ts_s if self.range_var_m2 is None else float(self.range_var_m2)
+
+    @property
+    def range_intensity_m2_s(self) -> float:
+        """Continuous intensity R = r * Ts (m^2 s) to give the Gramian (``noise_var``)."""
+        return self.r_m2 * self.ts_s
+
+    @property
+    def tolerance_s(self) -> float:
+        return 0.5 * self.ts_s if self.time_tolerance_s is None else float(self.time_tolerance_s)
+
+    @property
+    def neighbor_age_s(self) -> float:
+        return 0.5 * self.ts_s if self.max_neighbor_age_s is None else float(self.max_neighbor_age_s)
+
+    @property
+    def gate_threshold(self) -> float:
+        """Threshold on nu^2 / S (inf when gating is off)."""
+        return math.inf if self.gate_sigma is None else float(self.gate_sigma) ** 2
+
+    def p0(self) -> np.ndarray:
+        """Initial covariance of one follower, (4, 4)."""
+        return np.diag(np.asarray(self.p0_diag, dtype=float))
+
+    def q_robot(self, dt_s: float | None = None) -> np.ndarray:
+        """Process-noise covariance of one follower over one step, (4, 4)."""
+        dt = self.ts_s if dt_s is None else dt_s
+        return np.diag([self.q_vel_m2_s, self.q_vel_m2_s, self.q_vel_m2_s, self.q_yaw_rad2_s]) * dt
+
+    def inflation(self, elapsed_s: float) -> float:
+        """Factor on r after ``elapsed_s`` seconds of filtering."""
+        if self.initial_inflation == 1.0 or self.inflation_time_s == 0.0:
+            return 1.0
+        frac = max(0.0, 1.0 - elapsed_s / self.inflation_time_s)
+        return 1.0 + (self.initial_inflation - 1.0) * frac
+
+
+class UpdateStatus(enum.Enum):
+    """Fate of one range measurement."""
+
+    ACCEPTED = "accepted"
+    GATED = "gated"                                   # Mahalanobis gate
+    REJECTED_NONFINITE = "rejected_nonfinite"         # NaN/inf range
+    REJECTED_NEGATIVE = "rejected_negative"           # range < 0
+    REJECTED_BEYOND_RANGE = "rejected_beyond_range"   # range > Du
+    REJECTED_NEIGHBOR = "rejected_neighbor"           # neighbour estimate non-finite / not SPD / bad index
+    REJECTED_DEGENERATE = "rejected_degenerate"       # predicted range ~ 0: no Jacobian
+    REJECTED_NUMERICAL = "rejected_numerical"         # update refused: P would not stay SPD
+    STALE = "stale"                                   # measurement or neighbour estimate too old
+    FUTURE = "future"                                 # stamped after the filter time
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """Outcome of one update call (one entry per measurement, in the order given).
+
+    ``innovation``, ``innovation_var`` and ``mahalanobis2`` are evaluated at the prior (before
+    the iterations): ``nu = d - h(x_prior)``, ``S = H P H^T + R_eff`` (scalar, per
+    measurement), ``nu^2 / S``; NaN where the measurement was rejected before gating.
+    """
+
+    statuses: tuple[UpdateStatus, ...]
+    innovation: np.ndarray
+    innovation_var: np.ndarray
+    mahalanobis2: np.ndarray
+    n_iterations: int = 0
+
+    @property
+    def n_accepted(self) -> int:
+        return sum(s is UpdateStatus.ACCEPTED for s in self.statuses)
+
+    @property
+    def status(self) -> UpdateStatus | None:
+        """The status of a single measurement; for several, ACCEPTED if any was, else the first."""
+        if not self.statuses:
+            return None
+        if len(self.statuses) == 1 or self.n_accepted == 0:
+            return self.statuses[0]
+        return UpdateStatus.ACCEPTED
+
+
+@dataclass(frozen=True)
+class RangeMeasurement:
+    """One range that involves the decentralized filter's robot.
+
+    Attributes
+    ----------
+    range_m : measured distance, m (by the filter's robot or received from the other one).
+    neighbor : array index of the other robot (0 = leader).
+    x_neighbor : (4,) the neighbour's leader-frame estimate; ignored (may be None) for the leader.
+    p_neighbor : (4, 4) the neighbour's covariance block; ignored for the leader.
+    t_s : measurement time, s (None = the filter time).
+    t_neighbor_s : time of the neighbour estimate, s (None = the filter time).
+    """
+
+    range_m: float
+    neighbor: int
+    x_neighbor: np.ndarray | None = None
+    p_neighbor: np.ndarray | None = None
+    t_s: float | None = None
+    t_neighbor_s: float | None = None
+
+
+# --------------------------------------------------------------------------------------
+# pure functions
+# --------------------------------------------------------------------------------------
+
+
+def is_spd(P: np.ndarray) -> bool:
+    """True if P is finite, symmetric (to 1e-9 relative) and positive definite."""
+    P = np.asarray(P, dtype=float)
+    if P.ndim != 2 or P.shape[0] != P.shape[1] or not np.all(np.isfinite(P)):
+        return False
+    scale = max(1.0, float(np.max(np.abs(P))))
+    if np.max(np.abs(P - P.T)) > 1e-9 * scale:
+        return False
+    try:
+        np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+def predict(x: np.ndarray, P: np.ndarray, x_pred: np.ndarray, F: np.ndarray,
+            Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Generic EKF prediction: returns ``(x_pred, F P F^T + Q)`` (symmetrized)."""
+    P_new = F @ P @ F.T + Q
+    return np.asarray(x_pred, dtype=float), 0.5 * (P_new + P_new.T)
+
+
+def predict_robot(x_i, P_i, u_i, u_leader, dt_s: float, Q) -> tuple[np.ndarray, np.ndarray]:
+    """Predict one follower over one ZOH step of eq. (2).
+
+    x_i (4,), P_i (4, 4); u_i, u_leader (4,) body twists (vx, vy, vz, yaw_rate) of the robot and
+    of the leader, held over ``dt_s``; Q (4, 4).  The yaw is wrapped to [-pi, pi).
+    """
+    x_next, F = leader_frame_step(x_i, u_i, u_leader, dt_s)
+    x_next[3] = wrap_angle(x_next[3])
+    return predict(x_i, P_i, x_next, F, Q)
+
+
+class ZohGroupStep:
+    """Exact ZOH step of eq. (2) for all followers at once, for fixed inputs (callable).
+
+    ``ZohGroupStep(inputs, dt_s)(x) -> (x_next, F)``: inputs (N, 4) (row 0 = leader), x
+    ((N-1)*4,); x_next has wrapped yaws, F is the block-diagonal Jacobian.  The input-only
+    parts (body displacements, leader turn) are computed once, so re-evaluating the step at
+    other linearization points (iterations, batch solves) is cheap.  Equal to
+    :func:`planner.model.leader_frame_step` robot by robot.
+    """
+
+    __slots__ = ("n_f", "d_i", "d_1", "rt", "dyaw")
+
+    def __init__(self, inputs, dt_s: float):
+        inputs = np.asarray(inputs, dtype=float)
+        u_f, u_1 = inputs[1:], inputs[0]
+        self.n_f = u_f.shape[0]
+        self.d_i = np.stack(zoh_body_displacement(u_f[:, 0], u_f[:, 1], u_f[:, 2], u_f[:, 3], dt_s), axis=1)
+        self.d_1 = np.array(zoh_body_displacement(u_1[0], u_1[1], u_1[2], u_1[3], dt_s), dtype=float)
+        self.rt = rot_z(u_1[3] * dt_s).T
+        self.dyaw = (u_f[:, 3] - u_1[3]) * dt_s
+
+    def __call__(self, x) -> tuple[np.ndarray, np.ndarray]:
+        xs = np.asarray(x, dtype=float).reshape(self.n_f, KAPPA)
+        c, s = np.cos(xs[:, 3]), np.sin(xs[:, 3])
+        d_i = self.d_i
+        moved = xs[:, :3] - self.d_1
+        moved[:, 0] += c * d_i[:, 0] - s * d_i[:, 1]
+        moved[:, 1] += s * d_i[:, 0] + c * d_i[:, 1]
+        moved[:, 2] += d_i[:, 2]
+        rt = self.rt
+        out = np.empty_like(xs)
+        out[:, :3] = moved @ rt.T
+        out[:, 3] = wrap_angle(xs[:, 3] + self.dyaw)
+        dcol = np.zeros((self.n_f, 3))
+        dcol[:, 0] = -s * d_i[:, 0] - c * d_i[:, 1]
+        dcol[:, 1] = c * d_i[:, 0] - s * d_i[:, 1]
+        n = KAPPA * self.n_f
+        F = np.zeros((n, n))
+        for k in range(self.n_f):
+            o = KAPPA * k
+            F[o:o + 3, o:o + 3] = rt
+            F[o:o + 3, o + 3] = rt @ dcol[k]
+            F[o + 3, o + 3] = 1.0
+        return out.reshape(-1), F
+
+
+def group_step(x, inputs, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH step of eq. (2) for all followers: ``ZohGroupStep(inputs, dt_s)(x)``."""
+    return ZohGroupStep(inputs, dt_s)(x)
+
+
+def predict_group(x, P, inputs, dt_s: float, Q) -> tuple[np.ndarray, np.ndarray]:
+    """Predict the whole group: x ((N-1)*4,), P square, inputs (N, 4) (row 0 = leader), Q square."""
+    x_next, F = ZohGroupStep(inputs, dt_s)(x)
+    return predict(x, P, x_next, F, Q)
+
+
+def range_jacobians(p_i, p_j) -> tuple[float, np.ndarray, np.ndarray]:
+    """Eq. (21): range h = ||p_j - p_i|| and its Jacobians w.r.t. x_i and x_j (each (4,)).
+
+    ``H_i = [(p_i - p_j)^T / h, 0]``, ``H_j = -H_i``; positions in the leader frame (the
+    leader is at the origin).  Raises ValueError if h < 1e-6 m (no direction).
+    """
+    diff = np.asarray(p_i, dtype=float)[:3] - np.asarray(p_j, dtype=float)[:3]
+    h = float(np.linalg.norm(diff))
+    if h < _MIN_RANGE_M:
+        raise ValueError("range_jacobians: coincident positions")
+    H_i = np.zeros(KAPPA)
+    H_i[:3] = diff / h
+    return h, H_i, -H_i
+
+
+def pair_selection(pairs, n_robots: int) -> np.ndarray:
+    """Signed incidence (M, N-1): +1 at the measuring follower, -1 at the measured one."""
+    pairs = np.asarray(pairs, dtype=int).reshape(-1, 2)
+    sel = np.zeros((pairs.shape[0], n_robots))
+    rows = np.arange(pairs.shape[0])
+    sel[rows, pairs[:, 0]] += 1.0
+    sel[rows, pairs[:, 1]] -= 1.0
+    return sel[:, 1:]
+
+
+def group_ranges(x, pairs, selection: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted ranges of ordered pairs and their Jacobian w.r.t. the whole x (eq. 18/21).
+
+    x ((N-1)*4,); pairs (M, 2) int array of array robot indices (0 = leader); selection the
+    cached :func:`pair_selection` (optional).  Returns h (M,) and H (M, (N-1)*4).
+    """
+    x = np.asarray(x, dtype=float)
+    n_f = x.size // KAPPA
+    if selection is None:
+        selection = pair_selection(pairs, n_f + 1)
+    pos = x.reshape(n_f, KAPPA)[:, :3]
+    diff = selection @ pos                       # p_i - p_j (leader at the origin)
+    h = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    unit = diff / np.maximum(h, _MIN_RANGE_M)[:, None]
+    H = np.zeros((selection.shape[0], n_f, KAPPA))
+    H[:, :, :3] = selection[:, :, None] * unit[:, None, :]
+    return h, H.reshape(selection.shape[0], -1)
+
+
+def innovation_gate(nu, S_diag, threshold: float) -> np.ndarray:
+    """Squared Mahalanobis distances nu^2 / S and the mask of those within the gate."""
+    nu = np.asarray(nu, dtype=float)
+    S_diag = np.asarray(S_diag, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m2 = nu * nu / S_diag
+    return m2, np.isfinite(m2) & (m2 <= threshold)
+
+
+def joseph_update(P, K, H, R) -> np.ndarray:
+    """Joseph-form covariance update ``(I - K H) P (I - K H)^T + K R K^T`` (symmetrized)."""
+    P = np.asarray(P, dtype=float)
+    IKH = np.eye(P.shape[0]) - K @ H
+    P_new = IKH @ P @ IKH.T + K @ np.atleast_2d(R) @ K.T
+    return 0.5 * (P_new + P_new.T)
+
+
+def iterated_update(x, P, z, h_fn: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], R, *,
+                    n_iterations: int = 5, tol: float = 1e-7, wrap_yaw: bool = True):
+    """Iterated EKF (Gauss-Newton) update of a vector of measurements.
+
+    Iterates ``x_{k+1} = x_prior + K_k (z - h(x_k) - H_k (x_prior - x_k))`` with
+    ``K_k = P H_k^T (H_k P H_k^T + R)^-1``, H_k the Jacobian at x_k; ``n_iterations = 1`` is
+    the plain EKF update.  The covariance is the Joseph form with the last Jacobian.
+
+    Parameters
+    ----------
+    x (n,), P (n, n) prior; z (m,) measurements; h_fn(x) -> (h (m,), H (m, n)); R (m, m).
+    Yaw components (every 4th from index 3) are wrapped when ``wrap_yaw``.
+
+    Returns
+    -------
+    x_post (n,), P_post (n, n), iterations done.  Raises numpy.linalg.LinAlgError if the
+    innovation covariance is singular.
+    """
+    x_prior = np.asarray(x, dtype=float)
+    P = np.asarray(P, dtype=float)
+    z = np.asarray(z, dtype=float)
+    R = np.atleast_2d(np.asarray(R, dtype=float))
+    x_k = x_prior.copy()
+    done = 0
+    for done in range(1, n_iterations + 1):
+        h, H = h_fn(x_k)
+        PHt = P @ H.T
+        S = H @ PHt + R
+        cho = np.linalg.cholesky(0.5 * (S + S.T))
+        K = np.linalg.solve(cho.T, np.linalg.solve(cho, PHt.T)).T
+        x_new = x_prior + K @ (z - h - H @ (x_prior - x_k))
+        step = float(np.max(np.abs(x_new - x_k)))
+        x_k = x_new
+        if step < tol:
+            break
+    if n_iterations > 1:
+        # covariance at the final linearization point
+        h, H = h_fn(x_k)
+        PHt = P @ H.T
+        S = H @ PHt + R
+        K = np.linalg.solve(0.5 * (S + S.T), PHt.T).T
+    P_post = joseph_update(P, K, H, R)
+    if wrap_yaw:
+        x_k[3::KAPPA] = wrap_angle(x_k[3::KAPPA])
+    return x_k, P_post, done
+
+
+@dataclass
+class _Event:
+    """One entry of a filter's history: a prediction or a set of screened measurements."""
+
+    step_fn: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+    Q: np.ndarray | None = None
+    z: np.ndarray | None = None
+    h_fn: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+    R: np.ndarray | None = None      # (m, m)
+    W: np.ndarray | None = None      # cached inverse Cholesky factor of R
+
+
+def _prior_residual(x0, x_prior):
+    d = np.asarray(x0, dtype=float) - x_prior
+    d[3::KAPPA] = wrap_angle(d[3::KAPPA])
+    return d
+
+
+def _batch_eval(x0, x_prior, L0inv, events, masks, want_jac: bool):
+    """Whitened residuals (and Jacobian w.r.t. x0) of the batch problem."""
+    n = x0.size
+    res = [L0inv @ _prior_residual(x0, x_prior)]
+    jac = [L0inv] if want_jac else None
+    x = x0.copy()
+    Phi = np.eye(n)
+    for ev, mask in zip(events, masks):
+        if ev.step_fn is not None:
+            x, F = ev.step_fn(x)
+            if want_jac:
+                Phi = F @ Phi
+            continue
+        if mask is None or not mask.any():
+            continue
+        h, H = ev.h_fn(x)
+        if mask.all():
+            if ev.W is None:
+                ev.W = np.linalg.inv(np.linalg.cholesky(ev.R))
+            W = ev.W
+        else:
+            W = np.linalg.inv(np.linalg.cholesky(ev.R[np.ix_(mask, mask)]))
+        res.append(W @ (ev.z - h)[mask])
+        if want_jac:
+            jac.append(-(W @ H[mask]) @ Phi)
+    r_all = np.concatenate(res)
+    return r_all, (np.vstack(jac) if want_jac else None), x
+
+
+def batch_map(x_prior, P0, events: Sequence[_Event], *, x0_init=None, max_iterations: int = 20,
+              gate_sigma: float | None = 4.0, tol: float = 1e-9):
+    """Maximum-a-posteriori x(t0) from the prior N(x_prior, P0) and a history of events.
+
+    Minimizes ``|x0 - x_prior|^2_{P0^-1} + sum_k |z_k - h_k(x_k(x0))|^2_{R_k^-1}`` through the
+    exact (deterministic) dynamics by Levenberg-Marquardt, then re-solves once without the
+    measurements whose whitened residual exceeds ``gate_sigma``.  The covariance is then
+    recursed along the MAP trajectory (predictions with F P F^T + Q, Joseph updates with the
+    Jacobians at the MAP states), so the result is the linearized filter about the best
+    trajectory rather than about the running estimates.
+
+    Returns (x_end, P_end, x0_map, n_iterations, n_outliers).
+    """
+    x_prior = np.asarray(x_prior, dtype=float)
+    L0inv = np.linalg.inv(np.linalg.cholesky(P0))
+    masks = [None if ev.step_fn is not None else np.ones(ev.z.size, dtype=bool) for ev in events]
+    x0 = (x_prior if x0_init is None else np.asarray(x0_init, dtype=float)).copy()
+    total_iter = 0
+    n_out = 0
+    for attempt in range(2):
+        lam = 1e-4
+        r, J, _ = _batch_eval(x0, x_prior, L0inv, events, masks, True)
+        cost = float(r @ r)
+        for _ in range(max_iterations):
+            total_iter += 1
+            g = J.T @ r
+            A = J.T @ J
+            try:
+                delta = -np.linalg.solve(A + lam * np.diag(np.diag(A)), g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            x_try = x0 + delta
+            x_try[3::KAPPA] = wrap_angle(x_try[3::KAPPA])
+            r_try, J_try, _ = _batch_eval(x_try, x_prior, L0inv, events, masks, True)
+            c_try = float(r_try @ r_try)
+            if c_try <= cost:
+                x0, r, J = x_try, r_try, J_try
+                small = cost - c_try < tol * max(1.0, cost) or np.max(np.abs(delta)) < 1e-9
+                cost = c_try
+                lam = max(lam * 0.1, 1e-9)
+                if small:
+                    break
+            else:
+                lam *= 10.0
+                if lam > 1e8:
+                    break
+        if attempt == 1 or gate_sigma is None:
+            break
+        # outliers: whitened residual of each measurement at the MAP trajectory
+        x = x0.copy()
+        changed = False
+        for k, ev in enumerate(events):
+            if ev.step_fn is not None:
+                x, _ = ev.step_fn(x)
+                continue
+            h, _ = ev.h_fn(x)
+            e = (ev.z - h) / np.sqrt(np.diag(ev.R))
+            bad = np.abs(e) > gate_sigma
+            if bad.any():
+                masks[k] = masks[k] & ~bad
+                n_out += int(bad.sum())
+                changed = True
+        if not changed:
+            break
+    # covariance along the MAP trajectory
+    x = x0.copy()
+    P = np.asarray(P0, dtype=float).copy()
+    for ev, mask in zip(events, masks):
+        if ev.step_fn is not None:
+            x, F = ev.step_fn(x)
+            P = F @ P @ F.T + ev.Q
+            P = 0.5 * (P + P.T)
+            continue
+        if not mask.any():
+            continue
+        h, H = ev.h_fn(x)
+        H = H[mask]
+        R = ev.R[np.ix_(mask, mask)]
+        PHt = P @ H.T
+        K = np.linalg.solve(H @ PHt + R, PHt.T).T
+        P = joseph_update(P, K, H, R)
+    return x, P, x0, total_iter, n_out
+
+
+def nees(x_true, x_hat, P) -> float:
+    """Normalized estimation error squared e^T P^-1 e, with e = x_true - x_hat (yaw wrapped)."""
+    e = np.asarray(x_true, dtype=float).ravel() - np.asarray(x_hat, dtype=float).ravel()
+    e[3::KAPPA] = wrap_angle(e[3::KAPPA])
+    return float(e @ np.linalg.solve(P, e))
+
+
+# --------------------------------------------------------------------------------------
+# stateful filters
+# --------------------------------------------------------------------------------------
+
+
+def _screen_range(d: float, d_up: float) -> UpdateStatus | None:
+    if not math.isfinite(d):
+        return UpdateStatus.REJECTED_NONFINITE
+    if d < 0.0:
+        return UpdateStatus.REJECTED_NEGATIVE
+    if d > d_up:
+        return UpdateStatus.REJECTED_BEYOND_RANGE
+    return None
+
+
+def _time_status(t_meas: float | None, t_filter: float, tol: float) -> UpdateStatus | None:
+    if t_meas is None:
+        return None
+    if not math.isfinite(t_meas):
+        return UpdateStatus.REJECTED_NONFINITE
+    if t_meas < t_filter - tol:
+        return UpdateStatus.STALE
+    if t_meas > t_filter + tol:
+        return UpdateStatus.FUTURE
+    return None
+
+
+class _FilterBase:
+    """Time, counters and the shared update machinery."""
+
+    def __init__(self, x0: np.ndarray, P0: np.ndarray, config: EstimationConfig, t0_s: float):
+        if not is_spd(P0):
+            raise ValueError("P0: must be finite, symmetric, positive definite")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError("x0: must be finite")
+        if not math.isfinite(t0_s):
+            raise ValueError("t0_s: must be finite")
+        self.config = config
+        self.x = x0.astype(float).copy()
+        self.x[3::KAPPA] = wrap_angle(self.x[3::KAPPA])
+        self.P = 0.5 * (P0 + P0.T)
+        self.t_s = float(t0_s)
+        self.t0_s = float(t0_s)
+        self.counters: dict[UpdateStatus, int] = {s: 0 for s in UpdateStatus}
+        self.n_predictions = 0
+        self.n_batch_solves = 0
+        self._x_start = self.x.copy()
+        self._P_start = self.P.copy()
+        self._x0_map: np.ndarray | None = None
+        self._pending_batches = list(config.batch_times_s)
+        self._history: list[_Event] | None = [] if self._pending_batches else None
+
+    def _count(self, statuses: Sequence[UpdateStatus]) -> None:
+        for s in statuses:
+            self.counters[s] += 1
+
+    def _predict_checked(self, x_new: np.ndarray, P_new: np.ndarray, dt: float,
+                         step_fn, Q) -> bool:
+        if not (np.all(np.isfinite(x_new)) and is_spd(P_new)):
+            return False
+        self.x, self.P = x_new, P_new
+        self.t_s += dt
+        self.n_predictions += 1
+        if self._history is not None:
+            self._history.append(_Event(step_fn=step_fn, Q=Q))
+        return True
+
+    def _maybe_batch(self) -> None:
+        """Re-solve the history as one MAP problem when a batch time is reached."""
+        if self._history is None:
+            return
+        elapsed = self.t_s - self.t0_s
+        if elapsed < self._pending_batches[0] - 0.5 * self.config.ts_s:
+            return
+        while self._pending_batches and elapsed >= self._pending_batches[0] - 0.5 * self.config.ts_s:
+            self._pending_batches.pop(0)
+        try:
+            x_end, P_end, x0_map, _, _ = batch_map(
+                self._x_start, self._P_start, self._history, x0_init=self._x0_map,
+                max_iterations=self.config.batch_max_iterations,
+                gate_sigma=self.config.gate_sigma)
+            good = np.all(np.isfinite(x_end)) and is_spd(P_end)
+        except (np.linalg.LinAlgError, ValueError):
+            good = False
+        if good:
+            x_end = x_end.copy()
+            x_end[3::KAPPA] = wrap_angle(x_end[3::KAPPA])
+            self.x, self.P, self._x0_map = x_end, P_end, x0_map
+            self.n_batch_solves += 1
+        if not self._pending_batches:
+            self._history = None
+
+    def _apply(self, z, h_fn, R_eff, statuses: list[UpdateStatus], idx: list[int]):
+        """Gate the screened measurements ``idx`` at the prior, then iterate on the rest."""
+        m = len(statuses)
+        nu_all = np.full(m, np.nan)
+        s_all = np.full(m, np.nan)
+        m2_all = np.full(m, np.nan)
+        if not idx:
+            self._count(statuses)
+            self._maybe_batch()
+            return UpdateResult(tuple(statuses), nu_all, s_all, m2_all, 0)
+        z = np.asarray(z, dtype=float)
+        if self._history is not None:
+            self._history.append(_Event(z=z.copy(), h_fn=h_fn, R=np.array(R_eff, dtype=float)))
+        h0, H0 = h_fn(self.x)
+        S0 = np.einsum("ij,jk,ik->i", H0, self.P, H0) + np.diag(R_eff)
+        nu0 = z - h0
+        m2, ok = innovation_gate(nu0, S0, self.config.gate_threshold)
+        for k, i in enumerate(idx):
+            nu_all[i], s_all[i], m2_all[i] = nu0[k], S0[k], m2[k]
+            if not ok[k]:
+                statuses[i] = UpdateStatus.GATED
+        keep = np.flatnonzero(ok)
+        iters = 0
+        if keep.size:
+            def h_sub(x):
+                h, H = h_fn(x)
+                return h[keep], H[keep]
+            try:
+                x_new, P_new, iters = iterated_update(
+                    self.x, self.P, z[keep], h_sub, R_eff[np.ix_(keep, keep)],
+                    n_iterations=self.config.n_iterations)
+                good = np.all(np.isfinite(x_new)) and is_spd(P_new)
+            except (np.linalg.LinAlgError, ValueError):
+                good = False
+            if good:
+                self.x, self.P = x_new, P_new
+            for k in keep:
+                statuses[idx[k]] = UpdateStatus.ACCEPTED if good else UpdateStatus.REJECTED_NUMERICAL
+        self._count(statuses)
+        self._maybe_batch()
+        return UpdateResult(tuple(statuses), nu_all, s_all, m2_all, iters)
+
+    def _r_now(self) -> float:
+        return self.config.r_m2 * self.config.inflation(self.t_s - self.t0_s)
+
+
+class DecentralizedEKF(_FilterBase):
+    """EKF of one follower over its leader-frame state x_i (4,) (the decentralized scheme).
+
+    Use per step: :meth:`predict` with the robot's own twist and the leader's current twist
+    (Remark 1), then :meth:`update` with every range that involves the robot at that time:
+    its own ranges and those received from the others (leader included), each with the other
+    robot's broadcast estimate and covariance block (not needed for the leader, which is at
+    the origin).  The neighbour estimate is treated as independent of x_i and its covariance is
+    considered: the measurements of one step get the covariance
+    ``r I + s * Hn Pn Hn^T`` (``s = neighbor_cov_scale``), correlated between two ranges with the
+    same neighbour (d_ij and d_ji).
+
+    Parameters
+    ----------
+    robot : array index of the follower (>= 1).
+    x0 : (4,) initial estimate; P0 : (4, 4), default ``config.p0()``; t0_s : start time, s.
+    """
+
+    def __init__(self, robot: int, x0, P0=None, config: EstimationConfig | None = None,
+                 t0_s: float = 0.0):
+        if int(robot) < 1:
+            raise ValueError("DecentralizedEKF: robot must be a follower index >= 1 (0 is the leader)")
+        config = EstimationConfig() if config is None else config
+        x0 = np.asarray(x0, dtype=float).reshape(KAPPA)
+        P0 = config.p0() if P0 is None else np.asarray(P0, dtype=float).reshape(KAPPA, KAPPA)
+        super().__init__(x0, P0, config, t0_s)
+        self.robot = int(robot)
+
+    # accessors the planner needs -------------------------------------------------------
+    @property
+    def x_hat_i(self) -> np.ndarray:
+        """Current estimate x_i = (1p_i [m], 1psi_i [rad]), (4,) (a copy)."""
+        return self.x.copy()
+
+    @property
+    def P_i(self) -> np.ndarray:
+        """Current covariance block P_i, (4, 4) (a copy)."""
+        return self.P.copy()
+
+    def info_z(self) -> np.ndarray:
+        """P~_i^-1 = T_i^T P_i^-1 T_i, the prior information of robot i in z coordinates (eq. 31
+        with its transposition corrected; see :func:`planner.gramian.prior_info_z`)."""
+        from planner.gramian import prior_info_z
+        return prior_info_z(self.P, float(self.x[3]))
+
+    # filter steps ------------------------------------------------------------------------
+    def predict(self, u_i, u_leader, dt_s: float | None = None) -> bool:
+        """Advance by one ZOH step (default Ts) with the robot's and the leader's body twists.
+
+        Returns False (and changes nothing) if an input is non-finite or the result is not
+        usable.
+        """
+        dt = self.config.ts_s if dt_s is None else float(dt_s)
+        u_i = np.asarray(u_i, dtype=float)
+        u_leader = np.asarray(u_leader, dtype=float)
+        if not (dt > 0 and math.isfinite(dt) and np.all(np.isfinite(u_i)) and np.all(np.isfinite(u_leader))):
+            return False
+        Q = self.config.q_robot(dt)
+        step_fn = ZohGroupStep(np.stack([u_leader, u_i]), dt)
+        x_next, F = step_fn(self.x)
+        x_new, P_new = predict(self.x, self.P, x_next, F, Q)
+        return self._predict_checked(x_new, P_new, dt, step_fn, Q)
+
+    def update(self, measurements: Sequence[RangeMeasurement]) -> UpdateResult:
+        """Iterated update with the ranges of one time step (see the class docstring)."""
+        cfg = self.config
+        tol, max_age = cfg.tolerance_s, cfg.neighbor_age_s
+        statuses: list[UpdateStatus] = []
+        idx: list[int] = []
+        z, nbr_pos, nbr_P, nbr_id = [], [], [], []
+        for k, meas in enumerate(measurements):
+            st = _screen_range(float(meas.range_m), cfg.d_up_m)
+            if st is None:
+                st = _time_status(meas.t_s, self.t_s, tol)
+            j = int(meas.neighbor)
+            if st is None and (j == self.robot or j < 0):
+                st = UpdateStatus.REJECTED_NEIGHBOR
+            if st is None and j > 0:
+                st = self._screen_neighbor(meas, max_age)
+            statuses.append(st if st is not None else UpdateStatus.ACCEPTED)
+            if st is not None:
+                continue
+            idx.append(k)
+            z.append(float(meas.range_m))
+            if j == 0:
+                nbr_pos.append(np.zeros(3))
+                nbr_P.append(None)
+            else:
+                nbr_pos.append(np.asarray(meas.x_neighbor, dtype=float)[:3])
+                nbr_P.append(np.asarray(meas.p_neighbor, dtype=float)[:3, :3])
+            nbr_id.append(j)
+        if not idx:
+            return self._apply(z, None, None, statuses, idx)
+        pos_n = np.asarray(nbr_pos)
+        m = len(idx)
+
+        def h_fn(x):
+            diff = x[:3] - pos_n
+            h = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+            H = np.zeros((m, KAPPA))
+            H[:, :3] = diff / np.maximum(h, _MIN_RANGE_M)[:, None]
+            return h, H
+
+        # considered neighbour covariance, at the prior linearization (H_j = -H_i)
+        _, H0 = h_fn(self.x)
+        R_eff = np.eye(m) * self._r_now()
+        ids = np.asarray(nbr_id)
+        for j in set(nbr_id):
+            if j == 0:
+                continue
+            rows = np.flatnonzero(ids == j)
+            Pj = nbr_P[rows[0]]
+            Hj = -H0[rows, :3]
+            R_eff[np.ix_(rows, rows)] += cfg.neighbor_cov_scale * (Hj @ Pj @ Hj.T)
+        # a range at ~0 gives no direction
+        for k in range(m):
+            if np.linalg.norm(self.x[:3] - pos_n[k]) < _MIN_RANGE_M:
+                statuses[idx[k]] = UpdateStatus.REJECTED_DEGENERATE
+        good = [k for k in range(m) if statuses[idx[k]] is UpdateStatus.ACCEPTED]
+        if len(good) < m:
+            sel = np.asarray(good, dtype=int)
+            z = [z[k] for k in good]
+            pos_n = pos_n[sel]
+            R_eff = R_eff[np.ix_(sel, sel)]
+            idx = [idx[k] for k in good]
+            m = len(good)
+        return self._apply(np.asarray(z), h_fn, R_eff, statuses, idx)
+
+    def update_range(self, range_m: float, neighbor: int, x_neighbor=None, p_neighbor=None,
+                     t_s: float | None = None, t_neighbor_s: float | None = None) -> UpdateResult:
+        """Convenience: :meth:`update` with a single range."""
+        return self.update([RangeMeasurement(range_m, neighbor, x_neighbor, p_neighbor, t_s, t_neighbor_s)])
+
+    def _screen_neighbor(self, meas: RangeMeasurement, max_age: float) -> UpdateStatus | None:
+        if meas.x_neighbor is None or meas.p_neighbor is None:
+            return UpdateStatus.REJECTED_NEIGHBOR
+        xj = np.asarray(meas.x_neighbor, dtype=float)
+        Pj = np.asarray(meas.p_neighbor, dtype=float)
+        if xj.shape != (KAPPA,) or Pj.shape != (KAPPA, KAPPA):
+            return UpdateStatus.REJECTED_NEIGHBOR
+        if not (np.all(np.isfinite(xj)) and np.all(np.isfinite(Pj))):
+            return UpdateStatus.REJECTED_NEIGHBOR
+        if np.any(np.linalg.eigvalsh(0.5 * (Pj + Pj.T)) < 0.0):
+            return UpdateStatus.REJECTED_NEIGHBOR
+        if meas.t_neighbor_s is not None:
+            if not math.isfinite(meas.t_neighbor_s):
+                return UpdateStatus.REJECTED_NEIGHBOR
+            if meas.t_neighbor_s < self.t_s - max_age:
+                return UpdateStatus.STALE
+            if meas.t_neighbor_s > self.t_s + self.config.tolerance_s:
+                return UpdateStatus.FUTURE
+        return None
+
+
+class CentralizedEKF(_FilterBase):
+    """EKF over the whole leader-frame state x = (x_2, ..., x_N), ((N-1)*4,).
+
+    Parameters
+    ----------
+    n_robots : N (leader included, >= 2).
+    x0 : (N-1, 4) or ((N-1)*4,) initial estimate; P0 : square, default blkdiag(config.p0()).
+    """
+
+    def __init__(self, n_robots: int, x0, P0=None, config: EstimationConfig | None = None,
+                 t0_s: float = 0.0):
+        if int(n_robots) < 2:
+            raise ValueError("CentralizedEKF: need at least 2 robots")
+        config = EstimationConfig() if config is None else config
+        self.n_robots = int(n_robots)
+        n = KAPPA * (self.n_robots - 1)
+        x0 = np.asarray(x0, dtype=float).reshape(n)
+        P0 = np.kron(np.eye(self.n_robots - 1), config.p0()) if P0 is None else \
+            np.asarray(P0, dtype=float).reshape(n, n)
+        super().__init__(x0, P0, config, t0_s)
+        q = config.q_robot()
+        self._Q = np.kron(np.eye(self.n_robots - 1), q)
+
+    @property
+    def x_hat(self) -> np.ndarray:
+        """Current estimate, (N-1, 4) (row k = array robot k+1), a copy."""
+        return self.x.reshape(-1, KAPPA).copy()
+
+    def x_hat_i(self, robot: int) -> np.ndarray:
+        """Estimate of array robot ``robot`` (>= 1), (4,)."""
+        return self.x[self._sl(robot)].copy()
+
+    def P_i(self, robot: int) -> np.ndarray:
+        """Covariance block of array robot ``robot`` (>= 1), (4, 4)."""
+        sl = self._sl(robot)
+        return self.P[sl, sl].copy()
+
+    def info_z(self, robot: int) -> np.ndarray:
+        """P~_i^-1 = T_i^T P_i^-1 T_i of one robot (its diagonal block, eq. 17/31)."""
+        from planner.gramian import prior_info_z
+        return prior_info_z(self.P_i(robot), float(self.x[self._sl(robot)][3]))
+
+    def _sl(self, robot: int) -> slice:
+        robot = int(robot)
+        if not 1 <= robot < self.n_robots:
+            raise IndexError(f"robot {robot}: followers are 1..{self.n_robots - 1}")
+        return slice(KAPPA * (robot - 1), KAPPA * robot)
+
+    def predict(self, inputs, dt_s: float | None = None) -> bool:
+        """Advance one ZOH step with inputs (N, 4) (row 0 = leader twist). False = unchanged."""
+        dt = self.config.ts_s if dt_s is None else float(dt_s)
+        inputs = np.asarray(inputs, dtype=float)
+        if inputs.shape != (self.n_robots, KAPPA) or not np.all(np.isfinite(inputs)) \
+                or not (dt > 0 and math.isfinite(dt)):
+            return False
+        Q = self._Q if dt_s is None else np.kron(np.eye(self.n_robots - 1), self.config.q_robot(dt))
+        step_fn = ZohGroupStep(inputs, dt)
+        x_next, F = step_fn(self.x)
+        x_new, P_new = predict(self.x, self.P, x_next, F, Q)
+        return self._predict_checked(x_new, P_new, dt, step_fn, Q)
+
+    def update(self, pairs, ranges_m, t_s: float | None = None) -> UpdateResult:
+        """Iterated update with the ranges of one step.
+
+        pairs (M, 2) ordered (measuring robot, measured robot) array indices; ranges_m (M,).
+        """
+        cfg = self.config
+        pairs = np.asarray(pairs, dtype=int).reshape(-1, 2)
+        ranges = np.asarray(ranges_m, dtype=float).reshape(-1)
+        if ranges.shape[0] != pairs.shape[0]:
+            raise ValueError("CentralizedEKF.update: pairs and ranges_m differ in length")
+        t_st = _time_status(t_s, self.t_s, cfg.tolerance_s)
+        statuses: list[UpdateStatus] = []
+        idx: list[int] = []
+        for k in range(ranges.shape[0]):
+            st = t_st or _screen_range(float(ranges[k]), cfg.d_up_m)
+            i, j = int(pairs[k, 0]), int(pairs[k, 1])
+            if st is None and (i == j or min(i, j) < 0 or max(i, j) >= self.n_robots):
+                st = UpdateStatus.REJECTED_NEIGHBOR
+            statuses.append(st if st is not None else UpdateStatus.ACCEPTED)
+            if st is None:
+                idx.append(k)
+        sel_pairs = pairs[idx]
+        if idx:
+            h0, _ = group_ranges(self.x, sel_pairs)
+            for k in np.flatnonzero(h0 < _MIN_RANGE_M):
+                statuses[idx[k]] = UpdateStatus.REJECTED_DEGENERATE
+            idx = [i for i in idx if statuses[i] is UpdateStatus.ACCEPTED]
+            sel_pairs = pairs[idx]
+
+        selection = pair_selection(sel_pairs, self.n_robots)
+
+        def h_fn(x):
+            return group_ranges(x, sel_pairs, selection)
+
+        R_eff = np.eye(len(idx)) * self._r_now()
+        return self._apply(ranges[idx], h_fn, R_eff, statuses, idx)
