@@ -211,6 +211,7 @@ class SetpointInspector:
         self._t0: float | None = None
         self._t_last: float | None = None
         self.messages = 0
+        self._pending: dict[tuple[int, int], object] = {}
 
     def _vehicle(self, sysid: int) -> _VehicleState:
         v = self._vehicles.get(sysid)
@@ -245,6 +246,28 @@ class SetpointInspector:
                 veh.mode = protocol.mode_name(veh.autopilot, msg.custom_mode)
         elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(time_s, t_rel, msg)
+        elif mtype == "COMMAND_LONG":
+            self._pending[(msg.target_system, msg.command)] = msg
+        elif mtype == "COMMAND_ACK":
+            self._on_ack(msg)
+
+    def _on_ack(self, ack) -> None:
+        """Apply an accepted arm or mode command at once: heartbeats (1 Hz) lag behind it."""
+        sysid = ack.get_srcSystem()
+        cmd = self._pending.pop((sysid, ack.command), None)
+        if cmd is None or ack.result != 0 or sysid not in self._vehicles:
+            return
+        veh = self._vehicles[sysid]
+        if ack.command == protocol.MAV_CMD_COMPONENT_ARM_DISARM:
+            veh.armed = cmd.param1 == 1.0
+        elif ack.command == protocol.MAV_CMD_DO_SET_MODE:
+            if veh.autopilot is Autopilot.PX4:
+                custom = (int(cmd.param2) << 16) | (int(cmd.param3) << 24)
+            elif veh.autopilot is Autopilot.ARDUPILOT:
+                custom = int(cmd.param2)
+            else:
+                return
+            veh.mode = protocol.mode_name(veh.autopilot, custom)
 
     def _on_setpoint(self, time_s: float, t_rel: float, msg) -> None:
         lim = self.limits

@@ -175,6 +175,24 @@ def test_nonzero_setpoints_while_disarmed_are_a_warning(tmp_path):
     assert "NOT_EXTERNAL_MODE" not in k
 
 
+def test_accepted_commands_update_state_before_the_next_heartbeat(tmp_path):
+    """Heartbeats come at 1 Hz; an accepted OFFBOARD/arm takes effect at its ACK."""
+    p = tmp_path / "ack.tlog"
+    b = TlogBuilder(p)
+    b.heartbeat(0.0, Autopilot.PX4, "HOLD", armed=False)
+    b.stream(0.0, 0.5, 20.0)                                  # zero warm-up
+    b.command(0.5, 176, 29.0, 6.0, 0.0)                       # OFFBOARD, accepted
+    b.command(0.52, 400, 1.0)                                 # arm, accepted
+    b.command(0.54, 400, 0.0, result=4)                       # disarm FAILED: no effect
+    b.stream(0.6, 0.95, 20.0, vel_flu=(0.4, 0.0, 0.0))        # before the next heartbeat
+    b.close()
+    rep = inspect_tlog(p)
+    k = _kinds(rep)
+    assert all(a.severity.value == "info" for a in k.values()), k
+    v = rep.vehicles[0]
+    assert v.armed is True and v.mode == "OFFBOARD"
+
+
 @pytest.mark.parametrize("argv,match", [
     (["udpin:127.0.0.1"], "HOST:PORT"),
     (["udpout:localhost:99999"], "outside"),

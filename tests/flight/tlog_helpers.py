@@ -27,6 +27,14 @@ class TlogBuilder:
             2, ap, base, protocol.custom_mode_of(autopilot, mode), 4, 3)
         self.writer.write(msg.pack(self.vehicle), T0 + t)
 
+    def command(self, t: float, command: int, *params: float, result: int = 0) -> None:
+        """A COMMAND_LONG from the sender and the vehicle's COMMAND_ACK right after it."""
+        p = tuple(params) + (0.0,) * (7 - len(params))
+        self.writer.write(mavlink2.MAVLink_command_long_message(
+            self.sysid, 1, command, 0, *p).pack(self.sender), T0 + t)
+        self.writer.write(mavlink2.MAVLink_command_ack_message(
+            command, result, 0, 0, self.sysid, 191).pack(self.vehicle), T0 + t + 0.002)
+
     def setpoint(self, t: float, vel_flu=(0.0, 0.0, 0.0), yaw_rate_flu=0.0, *,
                  frame: int | None = None, mask: int | None = None) -> None:
         msg = velocity_setpoint_message(int(t * 1000), self.sysid, 1, vel_flu, yaw_rate_flu)
