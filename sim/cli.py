@@ -6,7 +6,7 @@ import sys
 
 from flight.cli import dispatch
 
-_SUBCOMMANDS = ("sim.experiment",)
+_SUBCOMMANDS = ("sim.experiment", "sim.vehicles")
 
 
 def main(argv: list[str] | None = None) -> int:

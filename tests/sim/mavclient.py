@@ -25,9 +25,13 @@ class ScriptedClient:
     """Listens on a free loopback port (like MAVSDK on 14540) and learns the autopilot's
     address from its first packet."""
 
-    def __init__(self, system_id: int = 1) -> None:
+    def __init__(self, system_id: int = 1, port: int = 0) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        try:
+            self.sock.bind(("127.0.0.1", port))
+        except OSError:
+            self.sock.close()
+            raise
         self.sock.setblocking(False)
         self.port = self.sock.getsockname()[1]
         self.peer: tuple[str, int] | None = None
