@@ -241,24 +241,48 @@ def _as_array(name: str, v: object, shape: tuple[int, ...] | None = None) -> np.
         raise _fail(Reason.BAD_FIELD, f"{name} is not a float array: {exc}") from None
     if shape is not None and a.shape != shape:
         raise _fail(Reason.BAD_SHAPE, f"{name} has shape {a.shape}, expected {shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise _fail(Reason.NON_FINITE, f"{name} has non-finite entries")
     a.setflags(write=False)
     return a
 
 
 def _check_covariance(name: str, p: np.ndarray) -> None:
-    scale = max(1.0, float(np.max(np.abs(p))))
+    # 4x4: plain Python floats are several times faster than numpy calls at this size.
+    m = p.tolist()
+    n = len(m)
+    scale = 1.0
+    for row in m:
+        for x in row:
+            if abs(x) > scale:
+                scale = abs(x)
     if scale > _P_MAX_ABS:
         raise _fail(Reason.OUT_OF_BOUNDS, f"{name} entry magnitude {scale:.3g} > {_P_MAX_ABS:g}")
-    asym = float(np.max(np.abs(p - p.T)))
-    if asym > P_SYMMETRY_TOL * scale:
-        raise _fail(Reason.NOT_SYMMETRIC, f"{name} asymmetry {asym:.3g}")
-    if np.any(np.diag(p) < 0.0):
-        raise _fail(Reason.NOT_PSD, f"{name} has a negative diagonal entry")
-    lam_min = float(np.linalg.eigvalsh(0.5 * p + 0.5 * p.T)[0])
-    if not lam_min >= -P_PSD_TOL * scale:  # also catches NaN
-        raise _fail(Reason.NOT_PSD, f"{name} lambda_min={lam_min:.3g}")
+    tol = P_SYMMETRY_TOL * scale
+    for i in range(n):
+        if m[i][i] < 0.0:
+            raise _fail(Reason.NOT_PSD, f"{name} has a negative diagonal entry")
+        for j in range(i):
+            if abs(m[i][j] - m[j][i]) > tol:
+                raise _fail(Reason.NOT_SYMMETRIC,
+                            f"{name}[{i},{j}]-{name}[{j},{i}] = {m[i][j] - m[j][i]:.3g}")
+    # lambda_min(P) > -delta  <=>  P + delta I is positive definite  <=>  Cholesky succeeds.
+    delta = P_PSD_TOL * scale
+    low = [[0.0] * n for _ in range(n)]
+    for j in range(n):
+        lj = low[j]
+        d = m[j][j] + delta
+        for k in range(j):
+            d -= lj[k] * lj[k]
+        if not d > 0.0:  # also catches NaN
+            raise _fail(Reason.NOT_PSD, f"{name} is not positive semi-definite")
+        ljj = lj[j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            li = low[i]
+            acc = m[i][j]
+            for k in range(j):
+                acc -= li[k] * lj[k]
+            li[j] = acc / ljj
 
 
 def _check_time(name: str, t: float, limits: Limits) -> None:
@@ -267,11 +291,12 @@ def _check_time(name: str, t: float, limits: Limits) -> None:
 
 
 def _check_estimate(x_hat: np.ndarray, p: np.ndarray, limits: Limits) -> None:
-    if np.max(np.abs(x_hat[:3])) > limits.max_abs_position_m:
+    x = x_hat.tolist()
+    if max(abs(x[0]), abs(x[1]), abs(x[2])) > limits.max_abs_position_m:
         raise _fail(Reason.OUT_OF_BOUNDS, f"|x_hat position| > {limits.max_abs_position_m} m")
-    if abs(x_hat[3]) > limits.max_abs_yaw_rad:
+    if abs(x[3]) > limits.max_abs_yaw_rad:
         raise _fail(Reason.OUT_OF_BOUNDS, f"|x_hat yaw| > {limits.max_abs_yaw_rad} rad")
-    if np.max(np.diag(p)) > limits.max_variance:
+    if max(p.diagonal().tolist()) > limits.max_variance:
         raise _fail(Reason.OUT_OF_BOUNDS, f"P diagonal > {limits.max_variance}")
 
 
