@@ -13,7 +13,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-_SUBCOMMANDS = ("flight.inspect",)
+_SUBCOMMANDS = ("flight.inspect", "flight.ping")
 
 
 def dispatch(prog: str, description: str, modules: Sequence[str],
@@ -38,7 +38,7 @@ def dispatch(prog: str, description: str, modules: Sequence[str],
 
 
 def main(argv: list[str] | None = None) -> int:
-    return dispatch("cg-flight", "MAVLink flight-stack tools (setpoint inspection).",
+    return dispatch("cg-flight", "MAVLink flight-stack tools (setpoint inspection, vehicle ping).",
                     _SUBCOMMANDS, argv)
 
 
