@@ -299,15 +299,18 @@ _FRAME_LOCAL_NED = mavlink.MAV_FRAME_LOCAL_NED
 _FRAME_BODY_NED = mavlink.MAV_FRAME_BODY_NED
 
 
-def rotation_ned_frd(rotation_enu_flu: np.ndarray) -> np.ndarray:
-    """Attitude FLU-in-ENU -> FRD-in-NED, built only from flight.frames conversions.
+# The frame changes as matrices, *derived from* flight.frames at import (column k is the
+# converted basis vector k), so flight.frames stays the one definition of the conventions
+# and the per-step telemetry is a few 3x3 products instead of many small function calls.
+_M_ENU_TO_NED = enu_to_ned(np.eye(3)).T
+_M_FLU_TO_FRD = flu_to_frd(np.eye(3)).T
+_M_FRD_TO_FLU = frd_to_flu(np.eye(3)).T
 
-    Column k of the result is body FRD axis k expressed in NED:
-    ``enu_to_ned(R_enu_flu @ frd_to_flu(e_k))``.
-    """
-    basis_flu = frd_to_flu(np.eye(3))           # row k = FRD axis k in FLU coordinates
-    cols_enu = rotation_enu_flu @ basis_flu.T    # column k = FRD axis k in ENU
-    return enu_to_ned(cols_enu.T).T
+
+def rotation_ned_frd(rotation_enu_flu: np.ndarray) -> np.ndarray:
+    """Attitude FLU-in-ENU -> FRD-in-NED: ``v_ned = R_ned_frd v_frd`` with
+    ``R_ned_frd = enu_to_ned o R_enu_flu o frd_to_flu`` (flight.frames conversions)."""
+    return _M_ENU_TO_NED @ rotation_enu_flu @ _M_FRD_TO_FLU
 
 
 def _quaternion_wxyz(r: np.ndarray) -> list[float]:
@@ -341,6 +344,29 @@ def _euler_zyx(r: np.ndarray) -> tuple[float, float, float]:
     pitch = -math.asin(max(-1.0, min(1.0, r[2, 0])))
     yaw = math.atan2(r[1, 0], r[0, 0])
     return roll, pitch, yaw
+
+
+@dataclass(frozen=True)
+class _Telemetry:
+    """One state in MAVLink's frames (NED world, FRD body), computed once per step."""
+
+    position_ned: tuple[float, float, float]
+    velocity_ned: tuple[float, float, float]
+    velocity_body_frd: tuple[float, float, float]
+    rates_frd: tuple[float, float, float]
+    euler_rad: tuple[float, float, float]
+    quaternion_ned_frd: list[float]
+
+    @classmethod
+    def of(cls, st: VehicleState, home_enu_m: np.ndarray) -> _Telemetry:
+        rot = st.rotation_enu_flu
+        world_ned = _M_ENU_TO_NED @ np.column_stack([st.position_enu_m - home_enu_m, st.velocity_enu_m_s])
+        body_frd = _M_FLU_TO_FRD @ np.column_stack([rot.T @ st.velocity_enu_m_s, st.body_rates_flu_rad_s])
+        r = _M_ENU_TO_NED @ rot @ _M_FRD_TO_FLU
+        (pn, vn), (pe, ve), (pd, vd) = world_ned.tolist()
+        (bx, p), (by, q), (bz, rr) = body_frd.tolist()
+        return cls((pn, pe, pd), (vn, ve, vd), (bx, by, bz), (p, q, rr), _euler_zyx(r),
+                   _quaternion_wxyz(r))
 
 
 class _DatagramWriter:
@@ -392,6 +418,8 @@ class Px4LikeAutopilot:
         self._land_candidate_since_s: float | None = None
         self._landed_since_s: float | None = None
         self._gcs_seen = False
+        self._step_state: VehicleState | None = None
+        self._step_telemetry: _Telemetry | None = None
         self._streams: dict[int, list] = {}
         for msg_id, hz in self._default_rates().items():
             self._streams[msg_id] = [1.0 / hz if hz > 0 else None, 0.0]
@@ -483,6 +511,8 @@ class Px4LikeAutopilot:
         if self._sock is None:
             raise RuntimeError("autopilot not started: call start() first")
         self._now_s = float(sim_time_s)
+        self._step_state = None
+        self._step_telemetry = None
         self._receive()
         self._supervise()
         if self._now_s + 1e-9 >= self._next_control_s:
@@ -494,6 +524,17 @@ class Px4LikeAutopilot:
             if self._next_control_s <= self._now_s:
                 self._next_control_s = self._now_s + self.config.control_period_s
         self._send_due_telemetry()
+
+    def _state(self) -> VehicleState:
+        """The vehicle's state at this step (read once per step)."""
+        if self._step_state is None:
+            self._step_state = self._world.state(self._index)
+        return self._step_state
+
+    def _telemetry(self) -> _Telemetry:
+        if self._step_telemetry is None:
+            self._step_telemetry = _Telemetry.of(self._state(), self._home_enu_m)
+        return self._step_telemetry
 
     # ------------------------------------------------------------------ receive
     def _receive(self) -> None:
@@ -703,7 +744,7 @@ class Px4LikeAutopilot:
             return mavlink.MAV_RESULT_ACCEPTED
         if msg_id not in self._streams:
             return mavlink.MAV_RESULT_UNSUPPORTED
-        self._send_stream(msg_id, self._world.state(self._index))
+        self._send_stream(msg_id)
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_request_capabilities(self, msg) -> int:
@@ -741,7 +782,7 @@ class Px4LikeAutopilot:
     def _set_mode(self, mode: FlightMode) -> None:
         if mode != self._mode:
             _log.info("autopilot %d: mode %s -> %s", self.config.instance, self._mode.name, mode.name)
-        st = self._world.state(self._index)
+        st = self._state()
         if mode == FlightMode.HOLD or mode == FlightMode.LAND:
             self._hold_enu_m = st.position_enu_m.copy()
             self._hold_yaw_rad = st.yaw_rad
@@ -750,7 +791,7 @@ class Px4LikeAutopilot:
         self._mode = mode
 
     def _enter_takeoff(self, altitude_m: float) -> None:
-        st = self._world.state(self._index)
+        st = self._state()
         self._takeoff_target_enu_m = np.array(
             [st.position_enu_m[0], st.position_enu_m[1], self._home_enu_m[2] + altitude_m])
         self._hold_yaw_rad = st.yaw_rad
@@ -789,7 +830,7 @@ class Px4LikeAutopilot:
         if not self._armed:
             world.set_motor_thrusts_n(i, [0.0] * 4)
             return
-        st = world.state(i)
+        st = self._state()
         if self._landed == LandedState.ON_GROUND:
             if not self._wants_takeoff():
                 idle = self.config.airframe.motor_idle_thrust_n
@@ -895,21 +936,18 @@ class Px4LikeAutopilot:
 
     def _send_due_telemetry(self) -> None:
         now = self._now_s
-        st = None
         for msg_id, stream in self._streams.items():
             interval, due = stream
             if interval is None or now + 1e-9 < due:
                 continue
-            if st is None:
-                st = self._world.state(self._index)
-            self._send_stream(msg_id, st)
+            self._send_stream(msg_id)
             due += interval
             stream[1] = due if due > now else now + interval
 
     def _time_boot_ms(self) -> int:
         return int(round((self._now_s - self._boot_time_s) * 1000.0)) & 0xFFFFFFFF
 
-    def _send_stream(self, msg_id: int, st: VehicleState) -> None:
+    def _send_stream(self, msg_id: int) -> None:
         mav = self._mav
         if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             base = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -920,24 +958,19 @@ class Px4LikeAutopilot:
             mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
                                self.custom_mode, status)
         elif msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE:
-            r = rotation_ned_frd(st.rotation_enu_flu)
-            roll, pitch, yaw = _euler_zyx(r)
-            p, q, rr = flu_to_frd(st.body_rates_flu_rad_s).tolist()
-            mav.attitude_send(self._time_boot_ms(), roll, pitch, yaw, p, q, rr)
+            tm = self._telemetry()
+            mav.attitude_send(self._time_boot_ms(), *tm.euler_rad, *tm.rates_frd)
         elif msg_id == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            x, y, z = enu_to_ned(st.position_enu_m - self._home_enu_m).tolist()
-            vx, vy, vz = enu_to_ned(st.velocity_enu_m_s).tolist()
-            mav.local_position_ned_send(self._time_boot_ms(), x, y, z, vx, vy, vz)
+            tm = self._telemetry()
+            mav.local_position_ned_send(self._time_boot_ms(), *tm.position_ned, *tm.velocity_ned)
         elif msg_id == mavlink.MAVLINK_MSG_ID_ODOMETRY:
-            r = rotation_ned_frd(st.rotation_enu_flu)
-            x, y, z = enu_to_ned(st.position_enu_m - self._home_enu_m).tolist()
-            vx, vy, vz = flu_to_frd(st.velocity_body_flu_m_s).tolist()
-            p, q, rr = flu_to_frd(st.body_rates_flu_rad_s).tolist()
+            tm = self._telemetry()
             unknown = [math.nan] + [0.0] * 20   # MAVLink: NaN in the first element = unknown
             time_us = int(round((self._now_s - self._boot_time_s) * 1e6))
             mav.odometry_send(time_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-                              x, y, z, _quaternion_wxyz(r), vx, vy, vz, p, q, rr, unknown, unknown,
-                              0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
+                              *tm.position_ned, tm.quaternion_ned_frd, *tm.velocity_body_frd,
+                              *tm.rates_frd, unknown, unknown, 0,
+                              mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
         elif msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             mav.extended_sys_state_send(mavlink.MAV_VTOL_STATE_UNDEFINED, int(self._landed))
         elif msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
@@ -950,7 +983,7 @@ class Px4LikeAutopilot:
                        | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
             mav.sys_status_send(sensors, sensors, sensors, 0, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
         elif msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            self._send_global_position(st)
+            self._send_global_position(self._telemetry())
         elif msg_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
             self._send_home_position()
         elif msg_id == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
@@ -971,12 +1004,12 @@ class Px4LikeAutopilot:
         lon = c.home_lon_deg + math.degrees(east_m / (_EARTH_RADIUS_M * math.cos(math.radians(c.home_lat_deg))))
         return int(round(lat * 1e7)), int(round(lon * 1e7))
 
-    def _send_global_position(self, st: VehicleState) -> None:
-        n, e, d = enu_to_ned(st.position_enu_m - self._home_enu_m).tolist()
-        vn, ve, vd = enu_to_ned(st.velocity_enu_m_s).tolist()
+    def _send_global_position(self, tm: _Telemetry) -> None:
+        n, e, d = tm.position_ned
+        vn, ve, vd = tm.velocity_ned
         lat, lon = self._geodetic(n, e)
         amsl = self.config.home_amsl_m - d
-        hdg = math.degrees(float(yaw_enu_to_ned(st.yaw_rad))) % 360.0
+        hdg = math.degrees(tm.euler_rad[2]) % 360.0
         self._mav.global_position_int_send(
             self._time_boot_ms(), lat, lon, int(round(amsl * 1000)), int(round(-d * 1000)),
             _cm_s(vn), _cm_s(ve), _cm_s(vd), int(hdg * 100) % 36000)

@@ -89,8 +89,8 @@ class ControllerGains:
 class ControlOutput:
     """One controller update."""
 
-    motor_thrusts_n: np.ndarray
-    """Commanded thrust of motors 1-4 (PX4 quad-X order), N, shape (4,)."""
+    motor_thrusts_n: list[float]
+    """Commanded thrust of motors 1-4 (PX4 quad-X order), N (4 floats)."""
     collective_thrust_n: float
     """Sum of the commanded thrusts after saturation handling, N."""
     saturated: bool
@@ -232,15 +232,16 @@ class CascadedController:
             yaw_rate_ff = yaw_rate_sp_rad_s if abs(lead) < g.max_yaw_lead_rad else 0.0
 
         # --- velocity loop -> desired thrust vector
-        vsx, vsy, vsz = (float(x) for x in velocity_sp_enu_m_s)
+        vsx, vsy, vsz = velocity_sp_enu_m_s
+        vsx, vsy, vsz = float(vsx), float(vsy), float(vsz)
         vx, vy, vz = state.velocity_enu_m_s.tolist()
         ex, ey, ez = vsx - vx, vsy - vy, vsz - vz
         ix, iy, iz = self._vel_integral
         kxy, kz = g.vel_p_xy_1_s, g.vel_p_z_1_s
         ax, ay, az = kxy * ex + ix, kxy * ey + iy, kz * ez + iz
         if accel_ff_enu_m_s2 is not None:
-            fx_, fy_, fz_ = (float(x) for x in accel_ff_enu_m_s2)
-            ax, ay, az = ax + fx_, ay + fy_, az + fz_
+            fx_, fy_, fz_ = accel_ff_enu_m_s2
+            ax, ay, az = ax + float(fx_), ay + float(fy_), az + float(fz_)
         az = max(az, -0.8 * GRAVITY_M_S2)   # never command a free fall or an inversion
         m = af.mass_kg
         fx, fy, fz = m * ax, m * ay, m * (az + GRAVITY_M_S2)
@@ -260,15 +261,13 @@ class CascadedController:
         n2 = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
         b2x, b2y, b2z = b2x / n2, b2y / n2, b2z / n2
         b1x, b1y, b1z = b2y * b3z - b2z * b3y, b2z * b3x - b2x * b3z, b2x * b3y - b2y * b3x
-        # M = R_d^T R: M[a][b] = b_a . r_b  (b_a desired axes, r_b current axes)
-        def dot_d(bx, by, bz, col):
-            return bx * (r00, r01, r02)[col] + by * (r10, r11, r12)[col] + bz * (r20, r21, r22)[col]
-        m01 = dot_d(b1x, b1y, b1z, 1)
-        m02 = dot_d(b1x, b1y, b1z, 2)
-        m10 = dot_d(b2x, b2y, b2z, 0)
-        m12 = dot_d(b2x, b2y, b2z, 2)
-        m20 = dot_d(b3x, b3y, b3z, 0)
-        m21 = dot_d(b3x, b3y, b3z, 1)
+        # M = R_d^T R: M[a][b] = (desired axis a) . (current axis b)
+        m01 = b1x * r01 + b1y * r11 + b1z * r21
+        m02 = b1x * r02 + b1y * r12 + b1z * r22
+        m10 = b2x * r00 + b2y * r10 + b2z * r20
+        m12 = b2x * r02 + b2y * r12 + b2z * r22
+        m20 = b3x * r00 + b3y * r10 + b3z * r20
+        m21 = b3x * r01 + b3y * r11 + b3z * r21
         # e_R = 1/2 vee(M - M^T)
         erx, ery, erz = 0.5 * (m21 - m12), 0.5 * (m02 - m20), 0.5 * (m10 - m01)
         kax, kay, kaz = g.att_p_1_s
@@ -301,7 +300,7 @@ class CascadedController:
             if abs(ez) < _INTEGRATE_BELOW_M_S:
                 iz = min(max(iz + gi_z * ez, -lim), lim)
             self._vel_integral = (ix, iy, iz)
-        return ControlOutput(motor_thrusts_n=np.array(thrusts), collective_thrust_n=sum(thrusts),
+        return ControlOutput(motor_thrusts_n=thrusts, collective_thrust_n=sum(thrusts),
                              saturated=saturated, velocity_sp_enu_m_s=(vsx, vsy, vsz),
                              yaw_sp_rad=self._yaw_sp)
 

@@ -78,6 +78,18 @@ class WorldConfig:
             raise ValueError("ground_friction must be positive")
 
 
+def _quat_to_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
+    """Rotation matrix of a (not necessarily normalised) quaternion (w, x, y, z)."""
+    n = w * w + x * x + y * y + z * z
+    s = 2.0 / n
+    xx, yy, zz = x * x * s, y * y * s, z * z * s
+    xy, xz, yz = x * y * s, x * z * s, y * z * s
+    wx, wy, wz = w * x * s, w * y * s, w * z * s
+    return np.array([[1.0 - yy - zz, xy - wz, xz + wy],
+                     [xy + wz, 1.0 - xx - zz, yz - wx],
+                     [xz - wy, yz + wx, 1.0 - xx - yy]])
+
+
 def _yaw_quat_wxyz(yaw_rad: float) -> list[float]:
     return [math.cos(yaw_rad / 2.0), 0.0, 0.0, math.sin(yaw_rad / 2.0)]
 
@@ -198,12 +210,14 @@ class World:
         return self.data.qpos[a + 3:a + 7].copy()
 
     def rotation_enu_flu(self, i: int) -> np.ndarray:
+        """Rotation body FLU -> world ENU (columns: body axes in world coordinates)."""
         self._check_index(i)
-        return self.data.xmat[self._body_ids[i]].reshape(3, 3).copy()
+        a = self._qpos_adr[i]
+        return _quat_to_matrix(*self.data.qpos[a + 3:a + 7].tolist())
 
     def yaw_rad(self, i: int) -> float:
-        r = self.data.xmat[self._body_ids[i]]
-        return math.atan2(r[3], r[0])
+        r = self.rotation_enu_flu(i)
+        return math.atan2(r[1, 0], r[0, 0])
 
     def velocity_enu_m_s(self, i: int) -> np.ndarray:
         """World-frame velocity of the centre of mass (free-joint linear velocity)."""
@@ -221,32 +235,40 @@ class World:
         return self.data.qvel[a + 3:a + 6].copy()
 
     def state(self, i: int) -> VehicleState:
-        """All of vehicle ``i``'s ground truth at the current time."""
+        """All of vehicle ``i``'s ground truth at the current time.
+
+        The rotation is computed from the free joint's quaternion, so it refers to the same
+        instant as the position (MuJoCo's ``xmat`` lags ``qpos`` by one step after
+        ``mj_step``)."""
         self._check_index(i)
         qa, va = self._qpos_adr[i], self._qvel_adr[i]
-        qpos, qvel = self.data.qpos, self.data.qvel
+        q = self.data.qpos[qa:qa + 7]
+        qv = self.data.qvel[va:va + 6]
         return VehicleState(
             time_s=float(self.data.time),
-            position_enu_m=qpos[qa:qa + 3].copy(),
-            quaternion_wxyz=qpos[qa + 3:qa + 7].copy(),
-            rotation_enu_flu=self.data.xmat[self._body_ids[i]].reshape(3, 3).copy(),
-            velocity_enu_m_s=qvel[va:va + 3].copy(),
-            body_rates_flu_rad_s=qvel[va + 3:va + 6].copy(),
+            position_enu_m=q[0:3].copy(),
+            quaternion_wxyz=q[3:7].copy(),
+            rotation_enu_flu=_quat_to_matrix(*q[3:7].tolist()),
+            velocity_enu_m_s=qv[0:3].copy(),
+            body_rates_flu_rad_s=qv[3:6].copy(),
         )
 
     # ----------------------------------------------------------------------------- motors
     def set_motor_thrusts_n(self, i: int, thrusts_n) -> None:
         """Command the four motor thrusts of vehicle ``i`` (PX4 quad-X order), newtons.
 
-        Values outside the airframe's range are clamped by MuJoCo (``ctrlrange``); NaN is an
-        error.
+        Values outside the airframe's range are clamped by MuJoCo (``ctrlrange``); a wrong
+        length or a non-finite value is an error.
         """
         self._check_index(i)
-        t = np.asarray(thrusts_n, dtype=float)
-        if t.shape != (4,) or not np.all(np.isfinite(t)):
+        try:
+            t0, t1, t2, t3 = (float(x) for x in thrusts_n)
+        except (TypeError, ValueError):
+            raise ValueError(f"thrusts_n must be 4 finite numbers, got {thrusts_n!r}") from None
+        if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2) and math.isfinite(t3)):
             raise ValueError(f"thrusts_n must be 4 finite numbers, got {thrusts_n!r}")
         a = self._ctrl_adr[i]
-        self.data.ctrl[a:a + 4] = t
+        self.data.ctrl[a:a + 4] = (t0, t1, t2, t3)
 
     def motor_thrusts_n(self, i: int) -> np.ndarray:
         """Thrust the motors of vehicle ``i`` currently produce (after the motor lag)."""

@@ -310,3 +310,20 @@ def test_takeoff_altitude_is_amsl_like_px4(sitl):
     ls.run(2.1)
     home = ls.client.last["HOME_POSITION"]
     assert home.altitude == 488_000
+
+
+def test_frame_matrices_agree_with_flight_frames():
+    """The autopilot's telemetry uses matrices derived from flight.frames; they must give
+    exactly what the functions give, and R_ned_frd must map FRD vectors like the chain
+    frd_to_flu -> R_enu_flu -> enu_to_ned."""
+    from flight.frames import enu_to_ned as e2n, flu_to_frd as l2d, frd_to_flu as d2l
+    from sim.autopilot import _M_ENU_TO_NED, _M_FLU_TO_FRD, rotation_ned_frd
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        v = rng.normal(size=3)
+        assert np.allclose(_M_ENU_TO_NED @ v, e2n(v))
+        assert np.allclose(_M_FLU_TO_FRD @ v, l2d(v))
+        a = rng.normal(size=3)
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        rot = q * np.sign(np.linalg.det(q))
+        assert np.allclose(rotation_ned_frd(rot) @ a, e2n(rot @ d2l(a)))
