@@ -11,7 +11,7 @@ import zenoh
 
 from planner.peers import ConfigError, PeerBus, validate_endpoint, validate_swarm_name, zenoh_config
 from tests.peers import samples as S
-from tests.peers.conftest import WAIT_S, free_port, wait_alive
+from tests.peers.conftest import WAIT_S, free_port, matched_publisher, wait_alive
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -176,3 +176,56 @@ def test_tls_endpoint_from_a_file_requires_the_ca(tmp_path):
                 assert s.info.peers_zid() == []
             finally:
                 s.close()
+
+
+def test_access_control_from_a_file_stops_a_member_publishing_as_another(tmp_path):
+    """ACL on the receiving node (here vehicle 2's peer; in a routed swarm, the router):
+    subject vehicle3 may put only on cg/alpha/*/3.  A forged plan of vehicle 4 published by
+    vehicle3's session never arrives, while its own plan, sent after it on the same session
+    with the same QoS (so it would arrive later), does."""
+    port = free_port()
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_text("vehicle2:secret2\nvehicle3:secret3\n")
+    everything = ["put", "liveliness_token", "declare_subscriber",
+                  "declare_liveliness_subscriber", "liveliness_query"]
+    acl = {
+        "enabled": True, "default_permission": "deny",
+        "rules": [
+            {"id": "own-keys", "permission": "allow", "flows": ["ingress"],
+             "messages": ["put", "liveliness_token"], "key_exprs": ["cg/alpha/*/3"]},
+            {"id": "subscribe", "permission": "allow", "flows": ["ingress"],
+             "messages": ["declare_subscriber", "declare_liveliness_subscriber",
+                          "liveliness_query"], "key_exprs": ["cg/alpha/**"]},
+            {"id": "deliver", "permission": "allow", "flows": ["egress"],
+             "messages": everything, "key_exprs": ["cg/alpha/**"]},
+        ],
+        "subjects": [{"id": "v3", "usernames": ["vehicle3"]}],
+        "policies": [{"rules": ["own-keys", "subscribe", "deliver"], "subjects": ["v3"]}],
+    }
+
+    def conf(user, password, **extra):
+        return {"mode": "peer", "scouting": {"multicast": {"enabled": False}},
+                "transport": {"auth": {"usrpwd": {"user": user, "password": password,
+                                                  "dictionary_file": str(dictionary)}}},
+                **extra}
+    hub = _file(tmp_path, "v2.json5", conf("vehicle2", "secret2", access_control=acl,
+                                           listen={"endpoints": [f"tcp/127.0.0.1:{port}"]}))
+    v3 = _file(tmp_path, "v3.json5", conf("vehicle3", "secret3", listen={"endpoints": []},
+                                          connect={"endpoints": [f"tcp/127.0.0.1:{port}"]}))
+    with PeerBus("alpha", 2).open(zenoh_config(config_file=hub)) as a, \
+            PeerBus("alpha", 3).open(zenoh_config(config_file=v3)) as b:
+        _exchange_one_plan(b, a)                       # allowed both ways
+        b.wait_until(lambda: 2 in b.alive(), WAIT_S)
+        a.publish_plan(S.plan(vehicle_id=2, seq=3))
+        assert b.wait_until(lambda: b.latest_plan(2) is not None, WAIT_S)
+        raw = zenoh.open(zenoh_config(config_file=v3))
+        try:
+            forged = matched_publisher(raw, "cg/alpha/plan/4")   # the route exists...
+            own = matched_publisher(raw, "cg/alpha/plan/3")
+            forged.put(S.plan(vehicle_id=4, seq=1).encode())     # ...but the ACL drops it
+            own.put(S.plan(vehicle_id=3, seq=50).encode())
+            assert a.wait_until(lambda: a.latest_plan(3).seq == 50, WAIT_S)
+        finally:
+            raw.close()
+        assert a.latest_plan(4) is None
+        assert a.counters()["plan.received"] == 2      # b's plan and the raw plan/3
