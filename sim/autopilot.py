@@ -307,6 +307,39 @@ _M_FLU_TO_FRD = flu_to_frd(np.eye(3)).T
 _M_FRD_TO_FLU = frd_to_flu(np.eye(3)).T
 
 
+class _SignedPermutation:
+    """A frame change that is a signed permutation (all of flight.frames' are), applied on
+    Python floats: out[k] = sign[k] * v[src[k]].  Built from the matrix, so it is exactly
+    what flight.frames defines."""
+
+    def __init__(self, matrix: np.ndarray) -> None:
+        m = np.asarray(matrix)
+        src, sign = [], []
+        for row in m:
+            nz = np.flatnonzero(row)
+            if len(nz) != 1 or abs(row[nz[0]]) != 1.0:
+                raise ValueError("not a signed permutation")
+            src.append(int(nz[0]))
+            sign.append(float(row[nz[0]]))
+        self.src, self.sign = tuple(src), tuple(sign)
+
+    def apply(self, v) -> tuple[float, float, float]:
+        s, g = self.src, self.sign
+        return (g[0] * v[s[0]], g[1] * v[s[1]], g[2] * v[s[2]])
+
+
+_ENU_TO_NED = _SignedPermutation(_M_ENU_TO_NED)
+_FLU_TO_FRD = _SignedPermutation(_M_FLU_TO_FRD)
+_FRD_TO_FLU = _SignedPermutation(_M_FRD_TO_FLU)
+
+
+def _rot_ned_frd_fast(rot: list) -> np.ndarray:
+    """rotation_ned_frd on a nested list: R'[a][b] = s_a t_b R[p_a][q_b]."""
+    p, s = _ENU_TO_NED.src, _ENU_TO_NED.sign
+    q, t = _FRD_TO_FLU.src, _FRD_TO_FLU.sign
+    return np.array([[s[a] * t[b] * rot[p[a]][q[b]] for b in range(3)] for a in range(3)])
+
+
 def rotation_ned_frd(rotation_enu_flu: np.ndarray) -> np.ndarray:
     """Attitude FLU-in-ENU -> FRD-in-NED: ``v_ned = R_ned_frd v_frd`` with
     ``R_ned_frd = enu_to_ned o R_enu_flu o frd_to_flu`` (flight.frames conversions)."""
@@ -359,14 +392,18 @@ class _Telemetry:
 
     @classmethod
     def of(cls, st: VehicleState, home_enu_m: np.ndarray) -> _Telemetry:
-        rot = st.rotation_enu_flu
-        world_ned = _M_ENU_TO_NED @ np.column_stack([st.position_enu_m - home_enu_m, st.velocity_enu_m_s])
-        body_frd = _M_FLU_TO_FRD @ np.column_stack([rot.T @ st.velocity_enu_m_s, st.body_rates_flu_rad_s])
-        r = _M_ENU_TO_NED @ rot @ _M_FRD_TO_FLU
-        (pn, vn), (pe, ve), (pd, vd) = world_ned.tolist()
-        (bx, p), (by, q), (bz, rr) = body_frd.tolist()
-        return cls((pn, pe, pd), (vn, ve, vd), (bx, by, bz), (p, q, rr), _euler_zyx(r),
-                   _quaternion_wxyz(r))
+        rot = st.rotation_enu_flu.tolist()
+        px, py, pz = (st.position_enu_m - home_enu_m).tolist()
+        vx, vy, vz = st.velocity_enu_m_s.tolist()
+        # body-frame velocity R^T v (FLU), then the frame changes as signed permutations
+        bvx = rot[0][0] * vx + rot[1][0] * vy + rot[2][0] * vz
+        bvy = rot[0][1] * vx + rot[1][1] * vy + rot[2][1] * vz
+        bvz = rot[0][2] * vx + rot[1][2] * vy + rot[2][2] * vz
+        r = _rot_ned_frd_fast(rot)
+        return cls(_ENU_TO_NED.apply((px, py, pz)), _ENU_TO_NED.apply((vx, vy, vz)),
+                   _FLU_TO_FRD.apply((bvx, bvy, bvz)),
+                   _FLU_TO_FRD.apply(tuple(st.body_rates_flu_rad_s.tolist())),
+                   _euler_zyx(r), _quaternion_wxyz(r))
 
 
 class _DatagramWriter:
@@ -418,6 +455,7 @@ class Px4LikeAutopilot:
         self._land_candidate_since_s: float | None = None
         self._landed_since_s: float | None = None
         self._gcs_seen = False
+        self._next_telemetry_s = 0.0
         self._step_state: VehicleState | None = None
         self._step_telemetry: _Telemetry | None = None
         self._streams: dict[int, list] = {}
@@ -447,6 +485,7 @@ class Px4LikeAutopilot:
         self._next_control_s = self._now_s
         for stream in self._streams.values():
             stream[1] = self._now_s
+        self._next_telemetry_s = self._now_s
         _log.info("autopilot %d (sysid %d) on udp %s:%d -> %s:%d", self.config.instance,
                   self.config.system_id, self.config.bind_host, self.local_port, *self._remote)
         return self
@@ -735,6 +774,7 @@ class Px4LikeAutopilot:
         else:
             return mavlink.MAV_RESULT_DENIED
         self._streams[msg_id][1] = self._now_s
+        self._next_telemetry_s = self._now_s
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, msg) -> int:
@@ -905,7 +945,8 @@ class Px4LikeAutopilot:
         elif self._landed == LandedState.LANDING:
             self._landed = LandedState.IN_AIR
         weight = self.config.airframe.mass_kg * GRAVITY_M_S2
-        speed = float(np.linalg.norm(st.velocity_enu_m_s))
+        vx, vy, vz = st.velocity_enu_m_s.tolist()
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if (speed < self.config.land_detect_speed_m_s
                 and out.collective_thrust_n < self.config.land_detect_thrust_fraction * weight):
             if self._land_candidate_since_s is None:
@@ -936,13 +977,19 @@ class Px4LikeAutopilot:
 
     def _send_due_telemetry(self) -> None:
         now = self._now_s
+        if now + 1e-9 < self._next_telemetry_s:
+            return
+        next_any = math.inf
         for msg_id, stream in self._streams.items():
             interval, due = stream
-            if interval is None or now + 1e-9 < due:
+            if interval is None:
                 continue
-            self._send_stream(msg_id)
-            due += interval
-            stream[1] = due if due > now else now + interval
+            if now + 1e-9 >= due:
+                self._send_stream(msg_id)
+                due += interval
+                due = stream[1] = due if due > now else now + interval
+            next_any = min(next_any, due)
+        self._next_telemetry_s = next_any
 
     def _time_boot_ms(self) -> int:
         return int(round((self._now_s - self._boot_time_s) * 1000.0)) & 0xFFFFFFFF

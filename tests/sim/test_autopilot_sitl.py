@@ -327,3 +327,26 @@ def test_frame_matrices_agree_with_flight_frames():
         q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
         rot = q * np.sign(np.linalg.det(q))
         assert np.allclose(rotation_ned_frd(rot) @ a, e2n(rot @ d2l(a)))
+
+
+def test_fast_telemetry_path_equals_the_matrix_path():
+    from sim.autopilot import _Telemetry, rotation_ned_frd
+    from sim.state import VehicleState
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        q, _r = np.linalg.qr(rng.normal(size=(3, 3)))
+        rot = q * np.sign(np.linalg.det(q))
+        st = VehicleState(0.0, rng.normal(size=3), np.array([1.0, 0, 0, 0]), rot,
+                          rng.normal(size=3), rng.normal(size=3))
+        home = rng.normal(size=3)
+        tm = _Telemetry.of(st, home)
+        assert np.allclose(tm.position_ned, enu_to_ned(st.position_enu_m - home))
+        assert np.allclose(tm.velocity_ned, enu_to_ned(st.velocity_enu_m_s))
+        assert np.allclose(tm.velocity_body_frd, flu_to_frd(rot.T @ st.velocity_enu_m_s))
+        assert np.allclose(tm.rates_frd, flu_to_frd(st.body_rates_flu_rad_s))
+        r = rotation_ned_frd(rot)
+        w, x, y, z = tm.quaternion_ned_frd
+        r_q = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        assert np.allclose(r_q, r, atol=1e-9)
