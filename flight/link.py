@@ -147,6 +147,7 @@ class CommandResult:
 
     @property
     def ok(self) -> bool:
+        """True if the vehicle accepted the command."""
         return self.status is CommandStatus.ACCEPTED
 
 
@@ -251,6 +252,7 @@ class LinkConfig:
 
     @property
     def endpoint(self) -> Endpoint:
+        """The parsed connection string."""
         return parse_connection_string(self.connection)
 
 
@@ -427,6 +429,7 @@ class VehicleLink:
     # -- lifecycle --
     @property
     def connected(self) -> bool:
+        """True between :meth:`connect` and :meth:`close`."""
         return self._transport is not None
 
     @property
@@ -654,6 +657,7 @@ class VehicleLink:
 
     @property
     def autopilot(self) -> Autopilot:
+        """Detected flavour (``UNKNOWN`` before the first vehicle heartbeat)."""
         return Autopilot.UNKNOWN if self._vehicle is None else self._vehicle.autopilot
 
     def telemetry(self) -> TelemetrySnapshot:
@@ -674,6 +678,7 @@ class VehicleLink:
             )
 
     def stats(self) -> LinkStats:
+        """Traffic and signing counters (the signing stats object is live)."""
         return LinkStats(self._packets_sent, self._packets_received, self._bad_packets,
                          self._ignored_other, self._signing_stats)
 
@@ -953,6 +958,7 @@ class SetpointSource:
         return sp
 
     def latest(self) -> Setpoint | None:
+        """The most recent command, or None if there has been none."""
         with self._lock:
             return self._latest
 
@@ -1028,6 +1034,7 @@ class SetpointStreamer:
 
     @property
     def status(self) -> StreamStatus:
+        """Current :class:`StreamStatus`."""
         with self._status_lock:
             return self._status
 

@@ -92,6 +92,8 @@ class ScriptedVehicle:
         self._mav = None
         self._send_lock = threading.Lock()
         self._setpoint_stream_start: float | None = None
+        #: set to stop sending anything (heartbeats, telemetry); commands are still answered
+        self.paused = threading.Event()
 
     # -- lifecycle --
     def start(self, peer: tuple[str, int] | None = None) -> "ScriptedVehicle":
@@ -172,6 +174,8 @@ class ScriptedVehicle:
         next_hb = next_tm = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
+            if self.paused.is_set():
+                next_hb = next_tm = now + hb_period
             if now >= next_hb:
                 self.send(self.heartbeat_message())
                 next_hb += hb_period

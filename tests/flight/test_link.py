@@ -227,9 +227,8 @@ def test_ages_follow_the_injected_clock(make_pair):
     fake = {"t": 1000.0}
     link, veh = make_pair(clock=lambda: fake["t"])
     link.wait_heartbeat(2.0)
-    veh.send_telemetry = False
-    veh.heartbeat_hz = 1e-3  # effectively stop heartbeats after the next one
-    time.sleep(0.15)  # let messages in flight land (they are stamped t = 1000)
+    veh.paused.set()
+    time.sleep(0.15)  # let packets in flight land (stamped t = 1000); loopback takes < 1 ms
     fake["t"] = 1010.0
     snap = link.telemetry()
     assert snap.heartbeat_age_s == pytest.approx(10.0, abs=1e-9)
