@@ -34,6 +34,8 @@ __all__ = [
     "propagate_columns",
     "propagate_global",
     "sample_columns",
+    "step_columns",
+    "interleave_samples",
     "global_rate",
     "leader_frame_state",
     "global_from_leader_frame",
@@ -147,20 +149,34 @@ def propagate_columns(pose0, vx, vy, vz, yaw_rate, dt_s):
     return xs, ys, zs, yaws
 
 
+def step_columns(pose, vx, vy, vz, yaw_rate, dt_s):
+    """One exact ZOH step of eq. (1), elementwise: poses (x, y, z, yaw) -> poses after dt_s.
+
+    Each argument may be a column of independent steps (numpy or CasADi).
+    """
+    ops = ops_for(vx, vy, vz, yaw_rate, *pose)
+    x, y, z, yaw = pose
+    dbx, dby, dbz = zoh_body_displacement(vx, vy, vz, yaw_rate, dt_s)
+    c, s = ops.cos(yaw), ops.sin(yaw)
+    return (x + c * dbx - s * dby, y + s * dbx + c * dby, z + dbz, yaw + yaw_rate * dt_s)
+
+
+def interleave_samples(starts, mids, last):
+    """Columns of step starts, step midpoints and the final pose -> 2K+1 samples in time order."""
+    ops = ops_for(*starts, *mids, *last)
+    return tuple(ops.concat([ops.interleave(a, b), e]) for a, b, e in zip(starts, mids, last))
+
+
 def sample_columns(pose0, vx, vy, vz, yaw_rate, dt_s):
     """Poses at step ends and step midpoints (2K+1 samples, in time order), exact ZOH.
 
     The quadrature nodes of composite Simpson (see planner.gramian).  Same arguments and
     backends as :func:`propagate_columns`.
     """
-    ops = ops_for(vx, vy, vz, yaw_rate, *pose0)
-    xs, ys, zs, yaws = propagate_columns(pose0, vx, vy, vz, yaw_rate, dt_s)
-    hx, hy, hz = zoh_body_displacement(vx, vy, vz, yaw_rate, dt_s / 2.0)
-    c, s = ops.cos(yaws[:-1]), ops.sin(yaws[:-1])
-    mids = (xs[:-1] + c * hx - s * hy, ys[:-1] + s * hx + c * hy, zs[:-1] + hz,
-            yaws[:-1] + yaw_rate * (dt_s / 2.0))
-    return tuple(ops.concat([ops.interleave(node[:-1], mid), node[-1]])
-                 for node, mid in zip((xs, ys, zs, yaws), mids))
+    nodes = propagate_columns(pose0, vx, vy, vz, yaw_rate, dt_s)
+    starts = tuple(node[:-1] for node in nodes)
+    mids = step_columns(starts, vx, vy, vz, yaw_rate, dt_s / 2.0)
+    return interleave_samples(starts, mids, tuple(node[-1] for node in nodes))
 
 
 def _check_array(name: str, value, shape_tail: tuple[int, ...], ndim: int) -> np.ndarray:

@@ -144,9 +144,32 @@ class InputSpline:
         b = basis_matrix(rel, self.n_ctrl, self.degree, self.duration_s)
         return b @ self.control_points.T
 
+    def evaluate_clamped(self, times_s) -> np.ndarray:
+        """Inputs (S, 4) at absolute times; before the start / after the end the first / last
+        control point holds (the clamped spline's end values)."""
+        t = np.clip(np.atleast_1d(np.asarray(times_s, dtype=float)), self.t_start_s, self.t_end_s)
+        return self.evaluate(t)
+
     def zoh_inputs(self, dt_s: float, n_steps: int, t0_s: float | None = None) -> np.ndarray:
         """Inputs (K, 4) held over K steps of dt from t0 (default: the start), sampled at the
-        step midpoints (the ZOH discretization the Gramian and the optimizer use)."""
+        step midpoints (the ZOH discretization the Gramian and the optimizer use); clamped
+        outside the domain."""
         t0 = self.t_start_s if t0_s is None else t0_s
         mids = t0 + (np.arange(n_steps) + 0.5) * dt_s
-        return self.evaluate(mids)
+        return self.evaluate_clamped(mids)
+
+    def resampled(self, t_start_s: float, duration_s: float, n_ctrl: int | None = None,
+                  u_low=None, u_up=None) -> "InputSpline":
+        """This plan re-expressed on another domain (warm start of a shifted horizon).
+
+        Least-squares fit of the clamped evaluation at 4N instants, optionally clipped to the
+        control-point box so the result stays feasible for the bounds.
+        """
+        n = self.n_ctrl if n_ctrl is None else n_ctrl
+        rel = np.linspace(0.0, duration_s, 4 * n)
+        ctrl = fit_control_points(rel, self.evaluate_clamped(t_start_s + rel), n, self.degree,
+                                  duration_s)
+        if u_low is not None or u_up is not None:
+            ctrl = np.clip(ctrl, -np.inf if u_low is None else u_low,
+                           np.inf if u_up is None else u_up)
+        return InputSpline(t_start_s, duration_s, ctrl, self.degree)

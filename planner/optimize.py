@@ -1,0 +1,789 @@
+"""Problem 1 of the paper in CasADi: CG-optimal inputs, decentralized and centralized.
+
+Each robot plans its own inputs as clamped B-splines (Remark 2): the decision variables are
+its 4 x N control points, boxed by the input limits (convex hull).  Prediction happens in
+the fixed frame of the leader at planning time t (Problem 1, last line: ``q(t) = (0,
+x_hat(t))``): the robot's own poses follow from its control points (exact ZOH kinematics
+on K steps), its neighbours' from their broadcast estimates and plans.  The CG block is
+computed with the same kernels as planner.gramian (composite Simpson on step ends and
+midpoints), so the optimizer's objective is the number the rest of the project reports.
+
+Objectives (:class:`Objective`)
+
+* ``same`` (eq. 37, decentralized): a follower maximizes the generalized-mean lambda_min of
+  its own diagonal block ``G~c^{ii}(-inf, tf) = Phi~_i^T (P~_i^-1 + G~o^{ii}) Phi~_i``.
+* ``trace`` (eq. 35, decentralized): the trace of that block.
+* the leader has no block of its own.  It maximizes what its edges add to its neighbours'
+  blocks: for each neighbour j the same metric of ``Phi~_j^T (P~_j^-1 + G~o^{jj}_{(1,j)})
+  Phi~_j``, where ``G~o^{jj}_{(1,j)}`` is the information of the pair (leader, j) only.
+  Everything in it is 1-hop data (j's estimate, covariance and plan).  See docs/math.md.
+* ``lambda_min`` (eq. 36, centralized baseline): all robots' control points at once, the
+  generalized mean over all eigenvalues of G~c(-inf, tf) with the full prior.
+
+Constraints (not all in the paper; docs/math.md gives the reasons)
+
+* input box on the control points (Remark 2);
+* collision: distance to each neighbour >= yl over the horizon.  Distances are sampled at the
+  2K+1 quadrature instants and aggregated per neighbour by a Kreisselmeier-Steinhauser soft
+  minimum (a smooth lower bound of the sampled minimum).  Between two samples h/2 apart the
+  distance can drop by at most L h / 4 with L = 2 sqrt(3) u_max the largest closing speed,
+  so the constraint asks for yl + L h / 4: the continuous-time predicted distance is >= yl.
+* connectivity: beyond Du the weight and its gradient vanish and an unconstrained optimizer
+  loses robots for good (REFERENCE.md).  Each edge of a spanning tree rooted at the leader
+  (given by the caller, e.g. :func:`spanning_tree`) is kept within ``keep_within_m`` (default
+  Dl = 5 m) over the horizon by a soft maximum, by both of its ends.
+
+Solver: IPOPT with exact Hessian, built once per problem shape (role, neighbour slots, K,
+N, objective) and re-solved with new parameters; warm start from the previous solution
+shifted in time (primal and multipliers); a wall-time cap; on failure or timeout the
+previous plan stays in force and the result says so (:class:`SolveStatus`).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from planner.gramian import diagonal_block, pair_information, phi_tilde, simpson_weights
+from planner.metrics import DEFAULT_P, check_exponent, generalized_mean_min, trace_metric
+from planner.model import (D_LOW_M, D_UP_M, KAPPA, SensingRange, interleave_samples,
+                           propagate_columns, sample_columns, step_columns)
+from planner.spline import DEFAULT_DEGREE, InputSpline, basis_matrix
+
+__all__ = [
+    "Objective",
+    "Role",
+    "SolveStatus",
+    "PlannerConfig",
+    "NeighbourInfo",
+    "PlanResult",
+    "LocalPlanner",
+    "CentralPlanner",
+    "predict_poses",
+    "spanning_tree",
+    "decentralized_round",
+]
+
+log = logging.getLogger(__name__)
+
+
+class Objective(str, enum.Enum):
+    SAME = "same"
+    TRACE = "trace"
+    LAMBDA_MIN = "lambda_min"
+
+
+class Role(str, enum.Enum):
+    LEADER = "leader"
+    FOLLOWER = "follower"
+
+
+class SolveStatus(str, enum.Enum):
+    OPTIMAL = "optimal"
+    ACCEPTABLE = "acceptable"           # IPOPT's acceptable tolerance reached
+    TIMEOUT = "timeout"                 # wall-time cap hit; previous plan kept
+    ITERATION_LIMIT = "iteration_limit"  # previous plan kept
+    INFEASIBLE = "infeasible"           # previous plan kept
+    FAILED = "failed"                   # any other solver failure; previous plan kept
+    NOT_SOLVED = "not_solved"           # nothing to solve (e.g. horizon too short)
+
+    @property
+    def accepted(self) -> bool:
+        return self in (SolveStatus.OPTIMAL, SolveStatus.ACCEPTABLE)
+
+
+_IPOPT_STATUS = {
+    "Solve_Succeeded": SolveStatus.OPTIMAL,
+    "Solved_To_Acceptable_Level": SolveStatus.ACCEPTABLE,
+    "Maximum_WallTime_Exceeded": SolveStatus.TIMEOUT,
+    "Maximum_CpuTime_Exceeded": SolveStatus.TIMEOUT,
+    "Maximum_Iterations_Exceeded": SolveStatus.ITERATION_LIMIT,
+    "Infeasible_Problem_Detected": SolveStatus.INFEASIBLE,
+}
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Parameters of Problem 1.  Defaults are the paper's values where it gives them."""
+
+    n_ctrl: int = 6                 # control points per channel (paper: 6 for 3 robots, 8 for 8)
+    degree: int = DEFAULT_DEGREE    # cubic B-splines
+    n_steps: int = 24               # K: ZOH steps of the horizon (not in the paper)
+    u_low: float = -1.0             # input limits ul, uu (paper: -1, 1) on every channel
+    u_up: float = 1.0
+    p: int = DEFAULT_P              # exponent of eqs. (36)-(37)
+    d_low_m: float = D_LOW_M        # sensing weight thresholds (paper: 5, 7 m)
+    d_up_m: float = D_UP_M
+    collision_m: float = 1.0        # yl: minimum inter-robot distance (not given in the paper)
+    keep_within_m: float = D_LOW_M  # spanning-tree edges stay within this distance
+    max_wall_time_s: float = 0.5
+    max_iter: int = 200
+    tol: float = 1e-4
+
+    def __post_init__(self) -> None:
+        SensingRange(self.d_low_m, self.d_up_m)
+        check_exponent(self.p)
+        if int(self.n_ctrl) != self.n_ctrl or self.n_ctrl < self.degree + 1:
+            raise ValueError(f"n_ctrl: must be an integer >= degree + 1, got {self.n_ctrl!r}")
+        if int(self.n_steps) != self.n_steps or self.n_steps < 2:
+            raise ValueError(f"n_steps: must be an integer >= 2, got {self.n_steps!r}")
+        if not (np.isfinite(self.u_low) and np.isfinite(self.u_up) and self.u_low < self.u_up):
+            raise ValueError("u_low, u_up: must be finite with u_low < u_up")
+        if not (0.0 < self.collision_m < self.keep_within_m <= self.d_up_m):
+            raise ValueError("collision_m, keep_within_m: need 0 < collision_m < keep_within_m <= d_up_m")
+        for name in ("max_wall_time_s", "tol"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
+        if int(self.max_iter) != self.max_iter or self.max_iter < 1:
+            raise ValueError(f"max_iter: must be a positive integer, got {self.max_iter!r}")
+
+    @property
+    def n_samples(self) -> int:
+        return 2 * self.n_steps + 1
+
+    @property
+    def max_closing_speed_m_s(self) -> float:
+        return 2.0 * np.sqrt(3.0) * max(abs(self.u_low), abs(self.u_up))
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        shape = (KAPPA, self.n_ctrl)
+        return np.full(shape, self.u_low), np.full(shape, self.u_up)
+
+
+@dataclass(frozen=True)
+class NeighbourInfo:
+    """What robot i knows of a neighbour j at planning time (all 1-hop data).
+
+    Attributes
+    ----------
+    vehicle_id : j (0 is the leader).
+    pose0 : (4,) j's pose at t in the fixed frame (the leader frame at t): zeros for the
+        leader, j's broadcast estimate x_hat_j otherwise.
+    plan : j's latest plan, or None (then j is predicted to hover: zero inputs).
+    inv_noise : 1/R_ij + 1/R_ji in 1/(m^2 s) (both directed ranges of the pair).
+    tree_edge : True if (i, j) is an edge of the connectivity tree (kept within range).
+    prior_info_z : (4, 4) j's P~_j^-1 (only the leader's objective uses it).
+    """
+
+    vehicle_id: int
+    pose0: np.ndarray
+    plan: InputSpline | None
+    inv_noise: float
+    tree_edge: bool = False
+    prior_info_z: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """Outcome of one solve.  ``plan`` is the plan in force after it (the new one if the
+    solve was accepted, the previous one otherwise, None if there was none)."""
+
+    status: SolveStatus
+    plan: InputSpline | None
+    objective: float            # metric value of ``plan`` (nan if unknown)
+    objective_initial: float    # metric value of the initial guess
+    iterations: int
+    solve_time_s: float
+    kept_previous: bool
+    message: str = ""
+    lam_x: np.ndarray | None = field(default=None, repr=False)
+    lam_g: np.ndarray | None = field(default=None, repr=False)
+
+
+# ----------------------------------------------------------------------------- helpers
+def predict_poses(pose0, plan: InputSpline | None, t0_s: float, horizon_s: float,
+                  n_steps: int) -> np.ndarray:
+    """Poses (2K+1, 4) at the optimizer's quadrature instants of [t0, t0 + horizon].
+
+    Inputs are the plan's values at the step midpoints held over each step (clamped outside
+    the plan's domain); no plan means hovering.
+    """
+    h = horizon_s / n_steps
+    u = np.zeros((n_steps, KAPPA)) if plan is None else plan.zoh_inputs(h, n_steps, t0_s)
+    cols = sample_columns(tuple(np.asarray(pose0, dtype=float)), u[:, 0], u[:, 1], u[:, 2],
+                          u[:, 3], h)
+    return np.stack(cols, axis=-1)
+
+
+def spanning_tree(positions_m, d_up_m: float = D_UP_M) -> dict[int, int]:
+    """Parent of each robot in a BFS tree of the sensing graph rooted at the leader (0).
+
+    Ties go to the closest robot.  Robots not connected to the leader get no parent.
+    """
+    p = np.asarray(positions_m, dtype=float)
+    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+    parent: dict[int, int] = {}
+    frontier = [0]
+    seen = {0}
+    while frontier:
+        nxt = []
+        for k in frontier:
+            for j in np.argsort(d[k]):
+                j = int(j)
+                if j not in seen and d[k, j] <= d_up_m:
+                    seen.add(j)
+                    parent[j] = k
+                    nxt.append(j)
+        frontier = nxt
+    return parent
+
+
+class _Params:
+    """Named slices of one flat CasADi parameter vector."""
+
+    def __init__(self) -> None:
+        self._parts: list[tuple[str, tuple[int, int], ca.SX]] = []
+        self.size = 0
+
+    def add(self, name: str, rows: int, cols: int = 1) -> ca.SX:
+        sym = ca.SX.sym(name, rows, cols)
+        self._parts.append((name, (rows, cols), sym))
+        self.size += rows * cols
+        return sym
+
+    def index(self, name: str) -> int:
+        """Offset of a scalar parameter in the flat vector."""
+        k = 0
+        for n, (rows, cols), _ in self._parts:
+            if n == name:
+                return k
+            k += rows * cols
+        raise KeyError(name)
+
+    def vector(self) -> ca.SX:
+        return ca.vertcat(*[ca.vec(s) for _, _, s in self._parts])
+
+    def pack(self, values: dict) -> np.ndarray:
+        out = []
+        for name, (rows, cols), _ in self._parts:
+            v = np.asarray(values[name], dtype=float)
+            if v.size != rows * cols:
+                raise ValueError(f"parameter {name}: expected {rows}x{cols} values, got {v.shape}")
+            out.append(np.reshape(v, (rows, cols), order="C").ravel(order="F"))
+        return np.concatenate(out)
+
+
+def _ipopt_options(cfg: PlannerConfig, warm: bool) -> dict:
+    opts = {
+        "print_time": False,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.tol": cfg.tol,
+        "ipopt.acceptable_tol": 10 * cfg.tol,
+        "ipopt.acceptable_iter": 5,
+        "ipopt.max_iter": int(cfg.max_iter),
+        "ipopt.max_wall_time": float(cfg.max_wall_time_s),
+        "ipopt.mu_strategy": "adaptive",
+        "ipopt.linear_solver": "mumps",
+    }
+    if warm:
+        opts.update({"ipopt.warm_start_init_point": "yes",
+                     "ipopt.warm_start_bound_push": 1e-6,
+                     "ipopt.warm_start_mult_bound_push": 1e-6,
+                     "ipopt.mu_init": 1e-4})
+    return opts
+
+
+@dataclass
+class _Shooting:
+    """A robot's predicted poses at the quadrature instants, in two equivalent forms.
+
+    ``single``: poses as explicit functions of the control points (cheap to evaluate; used
+    for reporting and for the initial values).  ``multiple``: step inputs and node poses as
+    extra decision variables tied by equality constraints (multiple shooting), so every
+    sample's term depends on a handful of variables and the Hessian of the Lagrangian stays
+    sparse (its dense single-shooting form costs ~2 million SX nodes for 2 neighbours).
+    """
+
+    single: tuple
+    multiple: tuple
+    variables: ca.SX          # lifted inputs and node poses
+    residuals: ca.SX          # == 0 at a consistent point
+    initial: ca.SX            # values of ``variables`` from ``single``
+
+
+def _own_samples(ctrl_flat, pose0, h, cfg: PlannerConfig) -> _Shooting:
+    """Own poses at the 2K+1 quadrature instants from the flat control points (CasADi)."""
+    k_steps = cfg.n_steps
+    mids_t = (np.arange(k_steps) + 0.5) / k_steps
+    b_mid = ca.DM(basis_matrix(mids_t, cfg.n_ctrl, cfg.degree, 1.0))
+    u_expr = b_mid @ ca.reshape(ctrl_flat, cfg.n_ctrl, KAPPA)          # (K, 4)
+    p0 = tuple(pose0[k] for k in range(KAPPA))
+    single = sample_columns(p0, u_expr[:, 0], u_expr[:, 1], u_expr[:, 2], u_expr[:, 3], h)
+    nodes = propagate_columns(p0, u_expr[:, 0], u_expr[:, 1], u_expr[:, 2], u_expr[:, 3], h)
+    u = ca.SX.sym("u", k_steps, KAPPA)
+    x = ca.SX.sym("q", k_steps, KAPPA)                                 # poses at t_1..t_K
+    starts = tuple(ca.vertcat(p0[k], x[:-1, k]) for k in range(KAPPA))
+    ucols = (u[:, 0], u[:, 1], u[:, 2], u[:, 3])
+    nxt = step_columns(starts, *ucols, h)
+    mids = step_columns(starts, *ucols, h / 2.0)
+    multiple = interleave_samples(starts, mids, tuple(x[-1, k] for k in range(KAPPA)))
+    residuals = ca.vertcat(ca.vec(u - u_expr), *[nxt[k] - x[:, k] for k in range(KAPPA)])
+    initial = ca.vertcat(ca.vec(u_expr), ca.vec(ca.horzcat(*[n[1:] for n in nodes])))
+    return _Shooting(single, multiple, ca.vertcat(ca.vec(u), ca.vec(x)), residuals, initial)
+
+
+def _distance(a_cols, b_cols):
+    dx, dy, dz = a_cols[0] - b_cols[0], a_cols[1] - b_cols[1], a_cols[2] - b_cols[2]
+    return ca.sqrt(dx * dx + dy * dy + dz * dz + 1e-18)
+
+
+def _metric(block, objective: Objective, p: int):
+    if objective is Objective.TRACE:
+        return trace_metric(block)
+    return generalized_mean_min(block, p)
+
+
+def _vech(m):
+    """Lower-triangular entries of a symmetric matrix (column by column)."""
+    n = m.shape[0]
+    return ca.vertcat(*[m[i, j] for j in range(n) for i in range(j, n)])
+
+
+def _unvech(v, n: int):
+    out = ca.SX(n, n)
+    k = 0
+    for j in range(n):
+        for i in range(j, n):
+            out[i, j] = v[k]
+            if i != j:
+                out[j, i] = v[k]
+            k += 1
+    return out
+
+
+@dataclass
+class _Built:
+    """A problem shape, lifted: x = [control points; vech of each CG block].
+
+    The metric (an inverse and a matrix power of the block) is a function of the block's 10
+    (or n(n+1)/2) entries only; making those entries decision variables tied by equality
+    constraints keeps the Hessian of the Lagrangian sparse in structure and about 30x
+    cheaper to build and evaluate than the Hessian of the composed objective.
+    """
+
+    params: _Params
+    n_c: int                        # control-point variables
+    n_lift: int                     # lifted block entries
+    n_ineq: int                     # inequality constraints (collision, connectivity)
+    nlp: dict
+    objective_fn: ca.Function       # (c, p) -> metric (unscaled, to be maximized)
+    lift_fn: ca.Function            # (c, p) -> lifted entries at c
+    solvers: dict = field(default_factory=dict)
+
+    def solver(self, cfg: PlannerConfig, warm: bool):
+        if warm not in self.solvers:
+            self.solvers[warm] = ca.nlpsol("cg_plan", "ipopt", self.nlp, _ipopt_options(cfg, warm))
+        return self.solvers[warm]
+
+
+def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of) -> _Built:
+    """Assemble the lifted NLP.
+
+    ``assemble(list of sample tuples) -> (information matrices, inequalities)`` builds the
+    observability sums G~o (which depend on every sample) and the collision/connectivity
+    constraints; ``metric_of(information matrices, sample tuples)`` is maximized (it adds the
+    prior and the transition to tf, which depend on the final poses only).  The information
+    entries become decision variables tied by equality constraints, so no Hessian term
+    couples all samples with the final pose.  ``assemble`` is called on the multiple-shooting
+    samples for the NLP and on the single-shooting ones for evaluation and initial values.
+    """
+    p_vec = par.vector()
+    samples_m = [s.multiple for s in shootings]
+    infos, ineq = assemble(samples_m)
+    info_scale = p_vec[par.index("info_scale")]
+    lifted_vars, ties = [], []
+    for k, info in enumerate(infos):
+        vb = _vech(info) / info_scale
+        b = ca.SX.sym(f"b{k}", vb.shape[0])
+        lifted_vars.append(b)
+        ties.append(vb - b)
+    lifted_infos = [info_scale * _unvech(b, info.shape[0]) for b, info in zip(lifted_vars, infos)]
+    scale = p_vec[par.index("scale")]
+    x = ca.vertcat(c, *[s.variables for s in shootings], *lifted_vars)
+    ineq_vec = ca.vertcat(*ineq)
+    g = ca.vertcat(ineq_vec, *[s.residuals for s in shootings], *ties)
+    nlp = {"x": x, "p": p_vec, "f": -metric_of(lifted_infos, samples_m) / scale, "g": g}
+    samples_s = [s.single for s in shootings]
+    infos_single, _ = assemble(samples_s)
+    init = ca.vertcat(*[s.initial for s in shootings],
+                      *[_vech(b) / info_scale for b in infos_single])
+    n_lift = int(x.shape[0] - c.shape[0])
+    return _Built(par, c.shape[0], n_lift, int(ineq_vec.shape[0]), nlp,
+                  ca.Function("metric", [c, p_vec], [metric_of(infos_single, samples_s)]),
+                  ca.Function("lift", [c, p_vec], [init]))
+
+
+def _constraint_block(own_cols, nbr_cols, h, cfg):
+    """Collision and connectivity constraints to one neighbour, one per sample (>= 0 when
+    satisfied): ``d - (yl + L h / 4)`` and ``keep_within - d``.
+
+    Per-sample rows keep the Hessian of the Lagrangian sparse (an aggregated soft minimum
+    couples every sample with every other one).
+    """
+    d = _distance(own_cols, nbr_cols)
+    required = cfg.collision_m + cfg.max_closing_speed_m_s * h / 4.0
+    return [d - required, cfg.keep_within_m - d]
+
+
+@lru_cache(maxsize=32)
+def _build_local(cfg: PlannerConfig, role: Role, n_slots: int, objective: Objective) -> _Built:
+    par = _Params()
+    pose0 = par.add("pose0", KAPPA)
+    h = par.add("h", 1)
+    par.add("scale", 1)
+    par.add("info_scale", 1)
+    prior = par.add("prior", KAPPA, KAPPA) if role is Role.FOLLOWER else None
+    slots = []
+    for k in range(n_slots):
+        slot = {"active": par.add(f"active{k}", 1), "inv_noise": par.add(f"inv_noise{k}", 1),
+                "pos": par.add(f"pos{k}", cfg.n_samples, 3)}
+        if role is Role.LEADER:
+            slot["ref"] = par.add(f"ref{k}", KAPPA)
+            slot["phi"] = par.add(f"phi{k}", KAPPA, KAPPA)
+            slot["prior"] = par.add(f"prior{k}", KAPPA, KAPPA)
+        slots.append(slot)
+    c = ca.SX.sym("c", KAPPA * cfg.n_ctrl)
+    shooting = _own_samples(c, pose0, h, cfg)
+    quad_w = ca.DM(simpson_weights(cfg.n_steps, 1.0)) * h
+    nbr_pos = [tuple(s["pos"][:, k] for k in range(3)) for s in slots]
+    ref = (pose0[0], pose0[1], pose0[2], pose0[3])
+    actives = [s["active"] for s in slots]
+
+    def assemble(samples):
+        own_pos = samples[0][:3]
+        if role is Role.FOLLOWER:
+            infos = [diagonal_block(own_pos, ref, nbr_pos, quad_w,
+                                    [s["active"] * s["inv_noise"] for s in slots],
+                                    cfg.d_low_m, cfg.d_up_m)]
+        else:
+            infos = [diagonal_block(pos, tuple(s["ref"][k] for k in range(4)), [own_pos], quad_w,
+                                    [s["active"] * s["inv_noise"]], cfg.d_low_m, cfg.d_up_m)
+                     for s, pos in zip(slots, nbr_pos)]
+        ineq = []
+        for pos in nbr_pos:
+            ineq += _constraint_block(own_pos, pos, h, cfg)
+        return infos, ineq
+
+    def metric_of(infos, samples):
+        if role is Role.FOLLOWER:
+            phi = phi_tilde(ref, tuple(samples[0][k][-1] for k in range(4)))
+            return _metric(phi.T @ (prior + infos[0]) @ phi, objective, cfg.p)
+        total = 0.0
+        for s, info in zip(slots, infos):
+            block = s["phi"].T @ (s["prior"] + info) @ s["phi"]
+            total = total + s["active"] * _metric(block, objective, cfg.p)
+        return total
+    return _lifted(par, c, [shooting], assemble, metric_of)
+
+
+@lru_cache(maxsize=8)
+def _build_central(cfg: PlannerConfig, n_robots: int, objective: Objective) -> _Built:
+    par = _Params()
+    poses0 = par.add("poses0", n_robots, KAPPA)
+    h = par.add("h", 1)
+    par.add("scale", 1)
+    par.add("info_scale", 1)
+    m = KAPPA * (n_robots - 1)
+    prior = par.add("prior", m, m)
+    inv_noise = par.add("inv_noise", n_robots, n_robots)
+    c = ca.SX.sym("c", n_robots * KAPPA * cfg.n_ctrl)
+    per = KAPPA * cfg.n_ctrl
+    shootings = [_own_samples(c[r * per:(r + 1) * per], poses0[r, :].T, h, cfg)
+                 for r in range(n_robots)]
+    quad_w = ca.DM(simpson_weights(cfg.n_steps, 1.0)) * h
+    refs = [tuple(poses0[r, k] for k in range(KAPPA)) for r in range(n_robots)]
+
+    def assemble(samples):
+        g_o = ca.SX.zeros(m, m)
+        ineq = []
+        for i in range(n_robots):
+            for j in range(i + 1, n_robots):
+                ii, ij, jj = pair_information(samples[i][:3], samples[j][:3], refs[i], refs[j],
+                                              quad_w, inv_noise[i, j], cfg.d_low_m, cfg.d_up_m)
+                bi, bj = KAPPA * (i - 1), KAPPA * (j - 1)
+                if i > 0:
+                    g_o[bi:bi + KAPPA, bi:bi + KAPPA] += ii
+                    g_o[bi:bi + KAPPA, bj:bj + KAPPA] += ij
+                    g_o[bj:bj + KAPPA, bi:bi + KAPPA] += ij.T
+                g_o[bj:bj + KAPPA, bj:bj + KAPPA] += jj
+                ineq += _constraint_block(samples[i][:3], samples[j][:3], h, cfg)
+        return [g_o], ineq
+
+    def metric_of(infos, samples):
+        phi = ca.diagcat(*[phi_tilde(refs[r], tuple(samples[r][k][-1] for k in range(KAPPA)))
+                           for r in range(1, n_robots)])
+        gram = phi.T @ (prior + infos[0]) @ phi
+        return trace_metric(gram) if objective is Objective.TRACE \
+            else generalized_mean_min(gram, cfg.p)
+    return _lifted(par, c, shootings, assemble, metric_of)
+
+
+def _status_from(stats: dict) -> SolveStatus:
+    return _IPOPT_STATUS.get(stats.get("return_status", ""), SolveStatus.FAILED)
+
+
+def _check_finite(name: str, value, shape=None) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if shape is not None and arr.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return arr
+
+
+def _initial_guess(cfg: PlannerConfig, t0_s: float, horizon_s: float,
+                   warm: InputSpline | None) -> np.ndarray:
+    lo, hi = cfg.bounds()
+    if warm is None:
+        return np.zeros((KAPPA, cfg.n_ctrl))
+    shifted = warm.resampled(t0_s, horizon_s, cfg.n_ctrl)
+    return np.clip(shifted.control_points, lo, hi)
+
+
+class _Solver:
+    """Shared solve logic: bounds, scaling, warm start, status, keeping the previous plan."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        self.cfg = cfg
+        self._lam: tuple[np.ndarray, np.ndarray] | None = None
+
+    @staticmethod
+    def _scaled(built: _Built, x0: np.ndarray, values: dict) -> np.ndarray:
+        """Parameter vector whose objective scale is the metric of the initial guess, so
+        IPOPT sees an objective of order one."""
+        metric0 = float(built.objective_fn(x0, built.params.pack({**values, "scale": 1.0})))  # c only
+        return built.params.pack({**values, "scale": max(abs(metric0), 1e-9)})
+
+    def _run(self, built: _Built, c0: np.ndarray, p: np.ndarray, lbg_ineq: np.ndarray,
+             t0_s: float, horizon_s: float, n_robots_in_x: int,
+             previous: InputSpline | None, warm: bool) -> tuple[PlanResult, list[InputSpline]]:
+        cfg = self.cfg
+        lo, hi = cfg.bounds()
+        lbc = np.tile(lo.ravel(), n_robots_in_x)
+        ubc = np.tile(hi.ravel(), n_robots_in_x)
+        c0 = np.clip(c0, lbc, ubc)
+        x0 = np.concatenate([c0, np.asarray(built.lift_fn(c0, p)).ravel()])
+        free = np.full(built.n_lift, np.inf)
+        lbx, ubx = np.concatenate([lbc, -free]), np.concatenate([ubc, free])
+        lbg = np.concatenate([lbg_ineq, np.zeros(built.n_lift)])
+        ubg = np.concatenate([np.full(built.n_ineq, np.inf), np.zeros(built.n_lift)])
+        use_warm = warm and self._lam is not None and self._lam[0].size == x0.size \
+            and self._lam[1].size == lbg.size
+        solver = built.solver(cfg, use_warm)
+        kwargs = {"x0": x0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
+        if use_warm:
+            kwargs["lam_x0"], kwargs["lam_g0"] = self._lam
+        start = time.perf_counter()
+        sol = solver(**kwargs)
+        elapsed = time.perf_counter() - start
+        stats = solver.stats()
+        status = _status_from(stats)
+        c_opt = np.asarray(sol["x"]).ravel()[:built.n_c]
+        metric0 = float(built.objective_fn(c0, p))
+        per = KAPPA * cfg.n_ctrl
+        if status.accepted and np.all(np.isfinite(c_opt)):
+            metric = float(built.objective_fn(c_opt, p))
+            self._lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+            plans = [InputSpline(t0_s, horizon_s, c_opt[r * per:(r + 1) * per]
+                                 .reshape(KAPPA, cfg.n_ctrl).copy(), cfg.degree)
+                     for r in range(n_robots_in_x)]
+            return PlanResult(status, plans[0], metric, metric0, int(stats.get("iter_count", 0)),
+                              elapsed, False, stats.get("return_status", "")), plans
+        log.warning("solve %s (%s); keeping the previous plan", status.value,
+                    stats.get("return_status"))
+        return PlanResult(status, previous, float("nan"), metric0, int(stats.get("iter_count", 0)),
+                          elapsed, True, stats.get("return_status", "")), []
+
+
+def _flat(ctrl: np.ndarray) -> np.ndarray:
+    """(4, N) control points -> the solver's layout (channel-major, N per channel)."""
+    return np.asarray(ctrl, dtype=float).reshape(KAPPA, -1).ravel()
+
+
+class LocalPlanner(_Solver):
+    """One robot's decentralized planner (SAME or trace), built once per shape.
+
+    Parameters
+    ----------
+    config : PlannerConfig
+    role : Role.LEADER for robot 1, Role.FOLLOWER otherwise.
+    n_slots : number of neighbour slots the problem is built for (unused slots are masked).
+    objective : Objective.SAME or Objective.TRACE.
+    """
+
+    def __init__(self, config: PlannerConfig, role: Role, n_slots: int,
+                 objective: Objective = Objective.SAME) -> None:
+        super().__init__(config)
+        objective = Objective(objective)
+        if objective is Objective.LAMBDA_MIN:
+            raise ValueError("objective: lambda_min is centralized; use CentralPlanner")
+        if int(n_slots) != n_slots or n_slots < 1:
+            raise ValueError(f"n_slots: must be a positive integer, got {n_slots!r}")
+        self.role = Role(role)
+        self.n_slots = int(n_slots)
+        self.objective = objective
+        self.current: InputSpline | None = None
+
+    @property
+    def built(self) -> _Built:
+        return _build_local(self.cfg, self.role, self.n_slots, self.objective)
+
+    def parameters(self, t0_s: float, horizon_s: float, own_pose0, own_prior_info_z,
+                   neighbours: Sequence[NeighbourInfo]) -> tuple[dict, np.ndarray]:
+        """Named parameter values and constraint lower bounds of one solve (validated)."""
+        cfg = self.cfg
+        if not (np.isfinite(horizon_s) and horizon_s > 0):
+            raise ValueError(f"horizon_s: must be finite and > 0, got {horizon_s!r}")
+        pose0 = _check_finite("own_pose0", own_pose0, (KAPPA,))
+        if len(neighbours) > self.n_slots:
+            raise ValueError(f"neighbours: {len(neighbours)} exceed the {self.n_slots} slots")
+        total_inv_noise = sum(float(nb.inv_noise) for nb in neighbours)
+        values: dict = {"pose0": pose0, "h": horizon_s / cfg.n_steps, "scale": 1.0,
+                        "info_scale": max(horizon_s * total_inv_noise, 1.0)}
+        if self.role is Role.FOLLOWER:
+            values["prior"] = _check_finite("own_prior_info_z", own_prior_info_z, (KAPPA, KAPPA))
+        lbg = []
+        far = np.tile(pose0[:3] + np.array([1e3, 0.0, 0.0]), (cfg.n_samples, 1))
+        for k in range(self.n_slots):
+            if k < len(neighbours):
+                nb = neighbours[k]
+                nb_pose0 = _check_finite(f"neighbours[{k}].pose0", nb.pose0, (KAPPA,))
+                inv_noise = float(nb.inv_noise)
+                if not (np.isfinite(inv_noise) and inv_noise >= 0):
+                    raise ValueError(f"neighbours[{k}].inv_noise: must be finite and >= 0")
+                poses = predict_poses(nb_pose0, nb.plan, t0_s, horizon_s, cfg.n_steps)
+                values.update({f"active{k}": 1.0, f"inv_noise{k}": inv_noise,
+                               f"pos{k}": poses[:, :3]})
+                lbg += [0.0] * cfg.n_samples + [0.0 if nb.tree_edge else -np.inf] * cfg.n_samples
+                if self.role is Role.LEADER:
+                    prior_j = np.eye(KAPPA) * 0.0 if nb.prior_info_z is None else \
+                        _check_finite(f"neighbours[{k}].prior_info_z", nb.prior_info_z, (KAPPA, KAPPA))
+                    values.update({f"ref{k}": poses[0], f"phi{k}": phi_tilde(poses[0], poses[-1]),
+                                   f"prior{k}": prior_j})
+            else:
+                values.update({f"active{k}": 0.0, f"inv_noise{k}": 0.0, f"pos{k}": far})
+                lbg += [-np.inf] * (2 * cfg.n_samples)
+                if self.role is Role.LEADER:
+                    values.update({f"ref{k}": np.zeros(KAPPA), f"phi{k}": np.eye(KAPPA),
+                                   f"prior{k}": np.eye(KAPPA)})
+        return values, np.asarray(lbg, dtype=float)
+
+    def metric(self, control_points, t0_s, horizon_s, own_pose0, own_prior_info_z,
+               neighbours) -> float:
+        """The objective's metric (to be maximized) of given control points (4, N)."""
+        values, _ = self.parameters(t0_s, horizon_s, own_pose0, own_prior_info_z, neighbours)
+        return float(self.built.objective_fn(_flat(control_points), self.built.params.pack(values)))
+
+    def solve(self, t0_s: float, horizon_s: float, own_pose0, own_prior_info_z,
+              neighbours: Sequence[NeighbourInfo], initial: InputSpline | None = None,
+              warm: bool = True) -> PlanResult:
+        """Solve robot i's Problem 1 over [t0, t0 + horizon] in the leader frame at t0.
+
+        ``own_pose0``: (4,) own pose at t0 in that frame (x_hat_i; zeros for the leader).
+        ``own_prior_info_z``: P~_i^-1 (followers).  ``initial``: initial guess (default:
+        the current plan shifted to the new horizon, else zero inputs).
+        """
+        values, lbg = self.parameters(t0_s, horizon_s, own_pose0, own_prior_info_z, neighbours)
+        guess = initial if initial is not None else self.current
+        x0 = _flat(_initial_guess(self.cfg, t0_s, horizon_s, guess))
+        p = self._scaled(self.built, x0, values)
+        result, plans = self._run(self.built, x0, p, lbg, t0_s, horizon_s, 1, self.current, warm)
+        if plans:
+            self.current = plans[0]
+        return result
+
+
+class CentralPlanner(_Solver):
+    """The centralized baseline: all robots' control points, lambda_min (eq. 36) of G~c."""
+
+    def __init__(self, config: PlannerConfig, n_robots: int,
+                 objective: Objective = Objective.LAMBDA_MIN) -> None:
+        super().__init__(config)
+        if int(n_robots) != n_robots or n_robots < 2:
+            raise ValueError(f"n_robots: must be an integer >= 2, got {n_robots!r}")
+        self.n_robots = int(n_robots)
+        self.objective = Objective(objective)
+        self.current: list[InputSpline] | None = None
+
+    @property
+    def built(self) -> _Built:
+        return _build_central(self.cfg, self.n_robots, self.objective)
+
+    def parameters(self, horizon_s, poses0, prior_info_z, inv_noise, tree_edges):
+        n = self.n_robots
+        m = KAPPA * (n - 1)
+        if not (np.isfinite(horizon_s) and horizon_s > 0):
+            raise ValueError(f"horizon_s: must be finite and > 0, got {horizon_s!r}")
+        values = {"poses0": _check_finite("poses0", poses0, (n, KAPPA)),
+                  "h": horizon_s / self.cfg.n_steps, "scale": 1.0,
+                  "info_scale": max(horizon_s * float(np.sum(inv_noise)) / n, 1.0),
+                  "prior": _check_finite("prior_info_z", prior_info_z, (m, m)),
+                  "inv_noise": _check_finite("inv_noise", inv_noise, (n, n))}
+        lbg = []
+        edges = {tuple(sorted(e)) for e in tree_edges}
+        for i in range(n):
+            for j in range(i + 1, n):
+                lbg += [0.0] * self.cfg.n_samples \
+                    + [0.0 if (i, j) in edges else -np.inf] * self.cfg.n_samples
+        return values, np.asarray(lbg, dtype=float)
+
+    def metric(self, control_points: Sequence, horizon_s, poses0, prior_info_z, inv_noise) -> float:
+        values, _ = self.parameters(horizon_s, poses0, prior_info_z, inv_noise, [])
+        x = np.concatenate([_flat(c) for c in control_points])
+        return float(self.built.objective_fn(x, self.built.params.pack(values)))
+
+    def solve(self, t0_s: float, horizon_s: float, poses0, prior_info_z, inv_noise,
+              tree_edges=(), initial: Sequence[InputSpline] | None = None,
+              warm: bool = True) -> tuple[PlanResult, list[InputSpline] | None]:
+        """Solve for all robots at once; returns (result of robot 1, all plans in force)."""
+        values, lbg = self.parameters(horizon_s, poses0, prior_info_z, inv_noise, tree_edges)
+        guesses = initial if initial is not None else self.current
+        x0 = np.concatenate([_flat(_initial_guess(self.cfg, t0_s, horizon_s,
+                                                  None if guesses is None else guesses[r]))
+                             for r in range(self.n_robots)])
+        p = self._scaled(self.built, x0, values)
+        result, plans = self._run(self.built, x0, p, lbg, t0_s, horizon_s, self.n_robots,
+                                  None if self.current is None else self.current[0], warm)
+        if plans:
+            self.current = plans
+        return result, self.current
+
+
+def decentralized_round(solve_one, plans: dict[int, InputSpline | None], order: Sequence[int],
+                        *, jacobi: bool = True, max_rounds: int = 5,
+                        settle_tol: float = 1e-3) -> tuple[dict[int, InputSpline | None], int]:
+    """In-process decentralized iterations: each robot re-solves given the others' plans.
+
+    ``solve_one(i, plans) -> PlanResult`` solves robot i's local problem with the
+    neighbours' plans taken from ``plans``.  Jacobi: every robot uses the previous round's
+    plans; otherwise (Gauss-Seidel / asynchronous) each uses the latest.  Stops when no
+    control point moves by more than ``settle_tol`` or after ``max_rounds``.
+
+    Returns (plans, rounds used).
+    """
+    current = dict(plans)
+    for rnd in range(1, max_rounds + 1):
+        snapshot = dict(current)
+        moved = 0.0
+        for i in order:
+            res = solve_one(i, snapshot if jacobi else current)
+            if res.plan is not None:
+                old = current.get(i)
+                if old is not None and old.control_points.shape == res.plan.control_points.shape:
+                    moved = max(moved, float(np.max(np.abs(old.control_points
+                                                           - res.plan.control_points))))
+                else:
+                    moved = np.inf
+                current[i] = res.plan
+        if moved <= settle_tol:
+            return current, rnd
+    return current, max_rounds
