@@ -183,6 +183,10 @@ def register(subparsers) -> None:
                    help="vehicle k binds this + k (default 14580; 0 = free ports)")
     p.add_argument("--remote-port-base", type=int, default=PX4_SITL_REMOTE_PORT_BASE,
                    help="vehicle k sends to this + k (default 14540)")
+    p.add_argument("--offboard-stream-s", type=float, default=1.0,
+                   help="how long setpoints must have streamed before OFFBOARD is accepted "
+                        "(default 1.0, PX4's ~1 s; MAVSDK's set-then-start flow needs a pause "
+                        "of this length between set_velocity_body() and offboard.start())")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     p.set_defaults(func=_run_vehicles)
 
@@ -196,9 +200,12 @@ def _run_vehicles(args) -> int:
     if not isinstance(level, int):
         raise ValueError(f"--log-level: unknown level {args.log_level!r}")
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not (math.isfinite(args.offboard_stream_s) and args.offboard_stream_s >= 0):
+        raise ValueError(f"--offboard-stream-s must be >= 0, got {args.offboard_stream_s}")
     config = FleetConfig(n_vehicles=args.robots, poses=grid_poses(args.robots, args.spacing),
                          local_port_base=args.local_port_base,
-                         remote_port_base=args.remote_port_base)
+                         remote_port_base=args.remote_port_base,
+                         autopilot=AutopilotConfig(offboard_stream_required_s=args.offboard_stream_s))
     with SitlFleet(config) as fleet:
         for k, port in enumerate(fleet.local_ports):
             print(f"vehicle {k}: sysid {k + 1}, udp 127.0.0.1:{port} -> "
