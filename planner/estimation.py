@@ -72,6 +72,7 @@ __all__ = [
     "iterated_update",
     "is_spd",
     "batch_map",
+    "ci_weight",
     "nees",
     "DecentralizedEKF",
     "CentralizedEKF",
@@ -128,15 +129,19 @@ class EstimationConfig:
     d_up_m: float = D_UP_M
     gate_sigma: float | None = 4.0
     n_iterations: int = 5
-    initial_inflation: float = 4.0
+    initial_inflation: float = 1.0
     inflation_time_s: float = 2.0
-    q_vel_m2_s: float = 1e-4
-    q_yaw_rad2_s: float = 1e-5
+    q_vel_m2_s: float = 1e-6
+    q_yaw_rad2_s: float = 1e-7
     neighbor_cov_scale: float = 1.0
     time_tolerance_s: float | None = None
     max_neighbor_age_s: float | None = None
     batch_times_s: tuple[float, ...] = (1.0, 2.0, 4.0, 8.0)
     batch_max_iterations: int = 20
+    neighbor_fusion: str = "ci"
+    first_estimate_jacobians: bool = True
+    fej_reset_m: float = 0.2
+    fej_reset_rad: float = 0.1
 
     def __post_init__(self) -> None:
         def _pos(name, v, allow_zero=False):
@@ -175,6 +180,10 @@ class EstimationConfig:
             _pos("batch_times_s", v)
         if list(times) != sorted(set(times)):
             raise ValueError("EstimationConfig.batch_times_s: must be strictly increasing")
+        _pos("fej_reset_m", self.fej_reset_m)
+        _pos("fej_reset_rad", self.fej_reset_rad)
+        if self.neighbor_fusion not in ("ci", "consider"):
+            raise ValueError("EstimationConfig.neighbor_fusion: 'ci' or 'consider'")
         if not (isinstance(self.batch_max_iterations, int) and self.batch_max_iterations >= 1):
             raise ValueError("EstimationConfig.batch_max_iterations: must be an int >= 1")
 
@@ -534,25 +543,11 @@ def _batch_eval(x0, x_prior, L0inv, events, masks, want_jac: bool):
     return r_all, (np.vstack(jac) if want_jac else None), x
 
 
-def batch_map(x_prior, P0, events: Sequence[_Event], *, x0_init=None, max_iterations: int = 20,
-              gate_sigma: float | None = 4.0, tol: float = 1e-9):
-    """Maximum-a-posteriori x(t0) from the prior N(x_prior, P0) and a history of events.
-
-    Minimizes ``|x0 - x_prior|^2_{P0^-1} + sum_k |z_k - h_k(x_k(x0))|^2_{R_k^-1}`` through the
-    exact (deterministic) dynamics by Levenberg-Marquardt, then re-solves once without the
-    measurements whose whitened residual exceeds ``gate_sigma``.  The covariance is then
-    recursed along the MAP trajectory (predictions with F P F^T + Q, Joseph updates with the
-    Jacobians at the MAP states), so the result is the linearized filter about the best
-    trajectory rather than about the running estimates.
-
-    Returns (x_end, P_end, x0_map, n_iterations, n_outliers).
-    """
-    x_prior = np.asarray(x_prior, dtype=float)
-    L0inv = np.linalg.inv(np.linalg.cholesky(P0))
-    masks = [None if ev.step_fn is not None else np.ones(ev.z.size, dtype=bool) for ev in events]
-    x0 = (x_prior if x0_init is None else np.asarray(x0_init, dtype=float)).copy()
+def _lm_solve(x0, x_prior, L0inv, events, masks, max_iterations, gate_sigma, tol):
+    """Levenberg-Marquardt on the batch problem; masks are updated in place (outliers)."""
     total_iter = 0
     n_out = 0
+    cost = math.inf
     for attempt in range(2):
         lam = 1e-4
         r, J, _ = _batch_eval(x0, x_prior, L0inv, events, masks, True)
@@ -599,6 +594,35 @@ def batch_map(x_prior, P0, events: Sequence[_Event], *, x0_init=None, max_iterat
                 changed = True
         if not changed:
             break
+    return x0, cost, total_iter, n_out
+
+
+def batch_map(x_prior, P0, events: Sequence[_Event], *, x0_init=None, extra_starts=(),
+              max_iterations: int = 20, gate_sigma: float | None = 4.0, tol: float = 1e-9):
+    """Maximum-a-posteriori x(t0) from the prior N(x_prior, P0) and a history of events.
+
+    Minimizes ``|x0 - x_prior|^2_{P0^-1} + sum_k |z_k - h_k(x_k(x0))|^2_{R_k^-1}`` through the
+    exact (deterministic) dynamics by Levenberg-Marquardt from ``x0_init`` (default the prior
+    mean) and from each of ``extra_starts``, keeping the lowest cost, and re-solves once
+    without the measurements whose whitened residual exceeds ``gate_sigma``.  The covariance is then
+    recursed along the MAP trajectory (predictions with F P F^T + Q, Joseph updates with the
+    Jacobians at the MAP states), so the result is the linearized filter about the best
+    trajectory rather than about the running estimates.
+
+    Returns (x_end, P_end, x0_map, n_iterations, n_outliers).
+    """
+    x_prior = np.asarray(x_prior, dtype=float)
+    L0inv = np.linalg.inv(np.linalg.cholesky(P0))
+    starts = [x_prior] if x0_init is None else [np.asarray(x0_init, dtype=float)]
+    starts += [np.asarray(v, dtype=float) for v in extra_starts]
+    best = None
+    for start in starts:
+        masks = [None if ev.step_fn is not None else np.ones(ev.z.size, dtype=bool) for ev in events]
+        x0, cost, it, n_out = _lm_solve(start.copy(), x_prior, L0inv, events, masks,
+                                        max_iterations, gate_sigma, tol)
+        if best is None or cost < best[1]:
+            best = (x0, cost, it, n_out, masks)
+    x0, _, total_iter, n_out, masks = best
     # covariance along the MAP trajectory
     x = x0.copy()
     P = np.asarray(P0, dtype=float).copy()
@@ -617,6 +641,57 @@ def batch_map(x_prior, P0, events: Sequence[_Event], *, x0_init=None, max_iterat
         K = np.linalg.solve(H @ PHt + R, PHt.T).T
         P = joseph_update(P, K, H, R)
     return x, P, x0, total_iter, n_out
+
+
+def _first_estimate(h_fn, x_lin):
+    """h at the argument, Jacobian at the fixed linearization point x_lin (FEJ)."""
+    H_lin = h_fn(x_lin)[1]
+
+    def h_fej(x):
+        return h_fn(x)[0], H_lin
+    return h_fej
+
+
+def _subset(h_fn, rows):
+    def h_sub(x):
+        h, H = h_fn(x)
+        return h[rows], H[rows]
+    return h_sub
+
+
+def ci_weight(P, H, R, n_golden: int = 20) -> float:
+    """Covariance-intersection weight omega in (0, 1) for fusing the prior (P) with the
+    information H^T R^-1 H of measurements whose errors may be correlated with it.
+
+    Minimizes trace((omega P^-1 + (1 - omega) H^T R^-1 H)^-1) by golden section; the fused
+    update is the EKF update with prior covariance P / omega and measurement covariance
+    R / (1 - omega), consistent for any correlation between the two.
+    """
+    # P = L L^T, L^T (H^T R^-1 H) L = V diag(lam) V^T:
+    # trace((w P^-1 + (1-w) Im)^-1) = sum_k c_k / (w + (1-w) lam_k), c_k = |L v_k|^2
+    L = np.linalg.cholesky(P)
+    G = np.linalg.solve(np.linalg.cholesky(R), H @ L)
+    lam, V = np.linalg.eigh(G.T @ G)
+    c = np.einsum("ij,ij->j", L @ V, L @ V)
+    lam = np.maximum(lam, 0.0)
+
+    def cost(w):
+        return float(np.sum(c / (w + (1.0 - w) * lam)))
+
+    lo, hi = 1e-3, 1.0 - 1e-3
+    g = 0.5 * (math.sqrt(5.0) - 1.0)
+    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+    fa, fb = cost(a), cost(b)
+    for _ in range(n_golden):
+        if fa < fb:
+            hi, b, fb = b, a, fa
+            a = hi - g * (hi - lo)
+            fa = cost(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + g * (hi - lo)
+            fb = cost(b)
+    return 0.5 * (lo + hi)
 
 
 def nees(x_true, x_hat, P) -> float:
@@ -677,16 +752,20 @@ class _FilterBase:
         self._x0_map: np.ndarray | None = None
         self._pending_batches = list(config.batch_times_s)
         self._history: list[_Event] | None = [] if self._pending_batches else None
+        self._x_lin: np.ndarray | None = None   # FEJ linearization point (after the batches)
+        self.n_linearization_resets = 0
 
     def _count(self, statuses: Sequence[UpdateStatus]) -> None:
         for s in statuses:
             self.counters[s] += 1
 
     def _predict_checked(self, x_new: np.ndarray, P_new: np.ndarray, dt: float,
-                         step_fn, Q) -> bool:
+                         step_fn, Q, x_lin_next=None) -> bool:
         if not (np.all(np.isfinite(x_new)) and is_spd(P_new)):
             return False
         self.x, self.P = x_new, P_new
+        if x_lin_next is not None:
+            self._x_lin = x_lin_next
         self.t_s += dt
         self.n_predictions += 1
         if self._history is not None:
@@ -705,6 +784,7 @@ class _FilterBase:
         try:
             x_end, P_end, x0_map, _, _ = batch_map(
                 self._x_start, self._P_start, self._history, x0_init=self._x0_map,
+                extra_starts=self._batch_starts(),
                 max_iterations=self.config.batch_max_iterations,
                 gate_sigma=self.config.gate_sigma)
             good = np.all(np.isfinite(x_end)) and is_spd(P_end)
@@ -717,9 +797,31 @@ class _FilterBase:
             self.n_batch_solves += 1
         if not self._pending_batches:
             self._history = None
+            if self.config.first_estimate_jacobians:
+                self._x_lin = self.x.copy()
 
-    def _apply(self, z, h_fn, R_eff, statuses: list[UpdateStatus], idx: list[int]):
-        """Gate the screened measurements ``idx`` at the prior, then iterate on the rest."""
+    def _batch_starts(self) -> list[np.ndarray]:
+        """Extra starting points of the batch solve (none by default)."""
+        return []
+
+    def _check_linearization_point(self) -> None:
+        """Move the FEJ linearization point to the estimate when they drift apart."""
+        if self._x_lin is None:
+            return
+        d = (self.x - self._x_lin).reshape(-1, KAPPA)
+        d[:, 3] = wrap_angle(d[:, 3])
+        cfg = self.config
+        if np.max(np.abs(d[:, :3])) > cfg.fej_reset_m or np.max(np.abs(d[:, 3])) > cfg.fej_reset_rad:
+            self._x_lin = self.x.copy()
+            self.n_linearization_resets += 1
+
+    def _apply(self, z, h_fn, R_eff, statuses: list[UpdateStatus], idx: list[int],
+               ci_mask: np.ndarray | None = None):
+        """Gate the screened measurements ``idx`` at the prior, then update with the rest.
+
+        ``ci_mask`` (per screened measurement) marks those fused by covariance intersection
+        (decentralized neighbour ranges); the others get the iterated EKF update first.
+        """
         m = len(statuses)
         nu_all = np.full(m, np.nan)
         s_all = np.full(m, np.nan)
@@ -729,8 +831,12 @@ class _FilterBase:
             self._maybe_batch()
             return UpdateResult(tuple(statuses), nu_all, s_all, m2_all, 0)
         z = np.asarray(z, dtype=float)
-        if self._history is not None:
-            self._history.append(_Event(z=z.copy(), h_fn=h_fn, R=np.array(R_eff, dtype=float)))
+        if ci_mask is None:
+            ci_mask = np.zeros(len(idx), dtype=bool)
+        n_iter = self.config.n_iterations
+        if self._x_lin is not None:
+            h_fn = _first_estimate(h_fn, self._x_lin)
+            n_iter = 1
         h0, H0 = h_fn(self.x)
         S0 = np.einsum("ij,jk,ik->i", H0, self.P, H0) + np.diag(R_eff)
         nu0 = z - h0
@@ -739,24 +845,33 @@ class _FilterBase:
             nu_all[i], s_all[i], m2_all[i] = nu0[k], S0[k], m2[k]
             if not ok[k]:
                 statuses[i] = UpdateStatus.GATED
-        keep = np.flatnonzero(ok)
+        exact = np.flatnonzero(~ci_mask)
+        if self._history is not None and exact.size:
+            self._history.append(_Event(z=z[exact].copy(), h_fn=_subset(h_fn, exact),
+                                        R=np.array(R_eff[np.ix_(exact, exact)], dtype=float)))
         iters = 0
-        if keep.size:
-            def h_sub(x):
-                h, H = h_fn(x)
-                return h[keep], H[keep]
+        for group, use_ci in ((np.flatnonzero(ok & ~ci_mask), False), (np.flatnonzero(ok & ci_mask), True)):
+            if not group.size:
+                continue
+            h_sub = _subset(h_fn, group)
+            R_sub = R_eff[np.ix_(group, group)]
             try:
-                x_new, P_new, iters = iterated_update(
-                    self.x, self.P, z[keep], h_sub, R_eff[np.ix_(keep, keep)],
-                    n_iterations=self.config.n_iterations)
+                P_use, R_use = self.P, R_sub
+                if use_ci:
+                    omega = ci_weight(self.P, h_sub(self.x)[1], R_sub)
+                    P_use, R_use = self.P / omega, R_sub / (1.0 - omega)
+                x_new, P_new, it = iterated_update(
+                    self.x, P_use, z[group], h_sub, R_use, n_iterations=n_iter)
+                iters = max(iters, it)
                 good = np.all(np.isfinite(x_new)) and is_spd(P_new)
             except (np.linalg.LinAlgError, ValueError):
                 good = False
             if good:
                 self.x, self.P = x_new, P_new
-            for k in keep:
+            for k in group:
                 statuses[idx[k]] = UpdateStatus.ACCEPTED if good else UpdateStatus.REJECTED_NUMERICAL
         self._count(statuses)
+        self._check_linearization_point()
         self._maybe_batch()
         return UpdateResult(tuple(statuses), nu_all, s_all, m2_all, iters)
 
@@ -792,6 +907,18 @@ class DecentralizedEKF(_FilterBase):
         super().__init__(x0, P0, config, t0_s)
         self.robot = int(robot)
 
+    def _batch_starts(self) -> list[np.ndarray]:
+        """The 4-state batch is cheap: also start from the prior with the yaw turned by
+        +-pi/2 and pi, so that a wrong basin of the range-only problem is left."""
+        out = []
+        for dyaw in (0.5 * np.pi, np.pi, -0.5 * np.pi):
+            x = self._x_start.copy()
+            x[3] = wrap_angle(x[3] + dyaw)
+            out.append(x)
+        if self._x0_map is not None:
+            out.append(self._x_start.copy())
+        return out
+
     # accessors the planner needs -------------------------------------------------------
     @property
     def x_hat_i(self) -> np.ndarray:
@@ -824,8 +951,11 @@ class DecentralizedEKF(_FilterBase):
         Q = self.config.q_robot(dt)
         step_fn = ZohGroupStep(np.stack([u_leader, u_i]), dt)
         x_next, F = step_fn(self.x)
+        x_lin_next = None
+        if self._x_lin is not None:
+            x_lin_next, F = step_fn(self._x_lin)
         x_new, P_new = predict(self.x, self.P, x_next, F, Q)
-        return self._predict_checked(x_new, P_new, dt, step_fn, Q)
+        return self._predict_checked(x_new, P_new, dt, step_fn, Q, x_lin_next)
 
     def update(self, measurements: Sequence[RangeMeasurement]) -> UpdateResult:
         """Iterated update with the ranges of one time step (see the class docstring)."""
@@ -890,7 +1020,10 @@ class DecentralizedEKF(_FilterBase):
             R_eff = R_eff[np.ix_(sel, sel)]
             idx = [idx[k] for k in good]
             m = len(good)
-        return self._apply(np.asarray(z), h_fn, R_eff, statuses, idx)
+        ci_mask = (np.asarray(nbr_id) > 0) if cfg.neighbor_fusion == "ci" else None
+        if ci_mask is not None and len(good) < len(nbr_id):
+            ci_mask = ci_mask[np.asarray(good, dtype=int)]
+        return self._apply(np.asarray(z), h_fn, R_eff, statuses, idx, ci_mask)
 
     def update_range(self, range_m: float, neighbor: int, x_neighbor=None, p_neighbor=None,
                      t_s: float | None = None, t_neighbor_s: float | None = None) -> UpdateResult:
@@ -976,8 +1109,11 @@ class CentralizedEKF(_FilterBase):
         Q = self._Q if dt_s is None else np.kron(np.eye(self.n_robots - 1), self.config.q_robot(dt))
         step_fn = ZohGroupStep(inputs, dt)
         x_next, F = step_fn(self.x)
+        x_lin_next = None
+        if self._x_lin is not None:
+            x_lin_next, F = step_fn(self._x_lin)
         x_new, P_new = predict(self.x, self.P, x_next, F, Q)
-        return self._predict_checked(x_new, P_new, dt, step_fn, Q)
+        return self._predict_checked(x_new, P_new, dt, step_fn, Q, x_lin_next)
 
     def update(self, pairs, ranges_m, t_s: float | None = None) -> UpdateResult:
         """Iterated update with the ranges of one step.
