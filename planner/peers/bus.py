@@ -24,8 +24,9 @@ import zenoh
 
 from planner.peers.config import zenoh_config
 from planner.peers.keys import SwarmKeys
-from planner.peers.wire import (DEFAULT_LIMITS, MAX_VEHICLE_ID, Clock, Kind, LeaderTwist, Limits,
-                                Message, Plan, Range, Reason, State, Status, WireError, decode)
+from planner.peers.wire import (DEFAULT_LIMITS, MAX_PAYLOAD_BYTES, MAX_VEHICLE_ID, Clock, Kind,
+                                LeaderTwist, Limits, Message, Plan, Range, Reason, State, Status,
+                                WireError, decode)
 
 __all__ = ["LEADER_ID", "KindQoS", "DEFAULT_QOS", "Inbox", "PeerBus"]
 
@@ -120,7 +121,7 @@ class Inbox:
         try:
             msg = self._check(kind, key, payload)
         except WireError as exc:
-            self._reject(kind, exc.reason, key, exc.detail)
+            self.reject(kind, exc.reason, key, exc.detail)
             return None
         except Exception:  # a bug in the codec must not kill the Zenoh thread
             _log.exception("internal error decoding %s on %s", kind.value, key)
@@ -146,7 +147,7 @@ class Inbox:
                 self._cond.notify_all()
                 callbacks = [cb for kinds, cb in self._on_message if kind in kinds]
         if stale:
-            self._reject(kind, Reason.STALE_REPLAYED, key,
+            self.reject(kind, Reason.STALE_REPLAYED, key,
                          f"order {order} not newer than last accepted {last}")
             return None
         for cb in callbacks:
@@ -170,7 +171,8 @@ class Inbox:
                             f"twist from {msg.vehicle_id}, leader is {self._leader_id}")
         return msg
 
-    def _reject(self, kind: Kind, reason: Reason, key: str, detail: str) -> None:
+    def reject(self, kind: Kind, reason: Reason, key: str, detail: str) -> None:
+        """Count and log one rejection (used by the transport for pre-decode checks)."""
         with self._cond:
             self._counters[f"{kind.value}.rejected.{reason.value}"] += 1
             self._version += 1
@@ -394,8 +396,13 @@ class PeerBus:
                 if sample.kind != zenoh.SampleKind.PUT:
                     self.inbox.count(f"{kind.value}.ignored_delete")
                     return
-                payload = sample.payload.to_bytes()
                 key = str(sample.key_expr)
+                if len(sample.payload) > MAX_PAYLOAD_BYTES:  # don't even copy it
+                    self.inbox.count(f"{kind.value}.received")
+                    self.inbox.reject(kind, Reason.OVERSIZED, key,
+                                      f"{len(sample.payload)} B > {MAX_PAYLOAD_BYTES} B")
+                    return
+                payload = sample.payload.to_bytes()
             except Exception:
                 _log.exception("could not read a %s sample", kind.value)
                 self.inbox.count(f"{kind.value}.rejected.internal_error")

@@ -4,7 +4,7 @@ Two sources:
 
 * the embedded default (:func:`zenoh_config` with no file): peer mode, listening on
   ``tcp/127.0.0.1:0`` (loopback, a free port), multicast scouting off, optional connect
-  endpoints;
+  endpoints, received messages capped at :data:`DEFAULT_MAX_MESSAGE_BYTES`;
 * a user's Zenoh JSON5 file (``config_file=``), taken as written, so a swarm can point at
   routers and set TLS, user/password or access control without code changes.  Explicit
   keyword arguments (mode, listen, connect, multicast_scouting) override the file's values;
@@ -23,9 +23,12 @@ from typing import Iterable
 
 import zenoh
 
-__all__ = ["ConfigError", "DEFAULT_LISTEN", "MODES", "validate_endpoint", "zenoh_config"]
+__all__ = ["ConfigError", "DEFAULT_LISTEN", "DEFAULT_MAX_MESSAGE_BYTES", "MODES", "validate_endpoint", "zenoh_config"]
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
+# Zenoh drops (uncounted, link kept) any received message above this; ours are <= 4 KB.
+# Zenoh's own default is 1 GB, which lets a hostile peer make us allocate that much.
+DEFAULT_MAX_MESSAGE_BYTES = 65536
 MODES = ("peer", "client", "router")
 _IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 _OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
@@ -103,6 +106,7 @@ def zenoh_config(*, config_file: str | PathLike[str] | None = None,
         listen_l = list(DEFAULT_LISTEN) if listen_l is None else listen_l
         connect_l = [] if connect_l is None else connect_l
         multicast_scouting = False if multicast_scouting is None else multicast_scouting
+        conf.insert_json5("transport/link/rx/max_message_size", str(DEFAULT_MAX_MESSAGE_BYTES))
     else:
         path = Path(config_file)
         if not path.exists():

@@ -150,9 +150,13 @@ def test_two_swarms_on_one_network_do_not_cross_talk(net):
         b8.publish_state(S.state(vehicle_id=8, t_s=float(seq)))
         a3.publish_plan(S.plan(vehicle_id=3, seq=seq))
         a3.publish_state(S.state(vehicle_id=3, t_s=float(seq)))
-    assert a2.wait_until(lambda: getattr(a2.latest_state(3), "t_s", 0) == 2.0, WAIT_S)
-    assert b7.wait_until(lambda: getattr(b7.latest_state(8), "t_s", 0) == 2.0, WAIT_S)
-    assert observer.wait_until(lambda: getattr(observer.latest_state(3), "t_s", 0) == 2.0, WAIT_S)
+    def got_both(bus, sender):
+        # plans (batched) and states (express) may arrive in either order: wait for both
+        return lambda: (getattr(bus.latest_state(sender), "t_s", 0) == 2.0
+                        and getattr(bus.latest_plan(sender), "seq", 0) == 2)
+    assert a2.wait_until(got_both(a2, 3), WAIT_S)
+    assert b7.wait_until(got_both(b7, 8), WAIT_S)
+    assert observer.wait_until(got_both(observer, 3), WAIT_S)
     for bus, own in ((a2, {3}), (b7, {8}), (observer, {3})):
         assert set(bus.latest_plans()) == own and set(bus.latest_states()) == own
         c = bus.counters()
@@ -282,3 +286,16 @@ def test_status_carries_the_bus_counters(net):
                      counters=inbox.counters())
     assert status.counters["plan.rejected.bad_magic"] == 1
     assert type(s).decode(status.encode()) == status
+
+
+def test_huge_payloads_are_cut_off_without_losing_the_link(net):
+    rx = net.bus("alpha", 2)
+    raw = net.raw_session()
+    pub = matched_publisher(raw, "cg/alpha/plan/3")
+    pub.put(bytes(5000))            # over our 4096 B limit: counted, never copied or decoded
+    pub.put(bytes(200_000))         # over the embedded config's 64 KB: Zenoh drops it
+    pub.put(S.plan(vehicle_id=3, seq=1).encode())
+    assert rx.wait_until(lambda: rx.latest_plan(3) is not None, WAIT_S)
+    c = rx.counters()
+    assert c["plan.rejected.oversized"] == 1 and c["plan.received"] == 2
+    assert raw.info.peers_zid() != []

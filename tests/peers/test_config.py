@@ -22,6 +22,7 @@ def test_embedded_default_is_peer_on_loopback_without_multicast():
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     assert json.loads(conf.get_json("connect/endpoints")) == []
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == 65536
 
 
 @pytest.mark.parametrize("endpoint", [

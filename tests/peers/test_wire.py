@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from planner.peers import (DEFAULT_LIMITS, MAX_PAYLOAD_BYTES, SCHEMA_VERSION, Clock, Health,
                            LeaderTwist, Limits, Mode, Plan, Range, Reason, State, Status,
@@ -222,6 +223,24 @@ def test_asymmetric_or_indefinite_covariance_is_rejected():
     ok = np.eye(4) * 0.4
     ok[0, 1], ok[1, 0] = 0.1, 0.1 + 1e-15
     State(2, 1.0, np.zeros(4), ok)
+
+
+@settings(max_examples=300, deadline=None)
+@given(arrays(np.float64, (4, 4), elements=st.floats(-2, 2)),
+       st.floats(-1.0, 1.0))
+def test_psd_check_agrees_with_eigenvalues(a, shift):
+    p = 0.5 * (a @ a.T + (a @ a.T).T) + shift * np.eye(4)
+    lam_min = np.linalg.eigvalsh(p)[0]
+    tol = 1e-9 * max(1.0, np.abs(p).max())
+    if abs(lam_min) < 1e3 * tol:
+        return  # too close to the threshold for either computation to be the judge
+    accepted = True
+    try:
+        State(2, 1.0, np.zeros(4), p)
+    except WireError as exc:
+        assert exc.reason is Reason.NOT_PSD
+        accepted = False
+    assert accepted == (lam_min > 0)
 
 
 def test_covariance_with_huge_entries_is_rejected():
