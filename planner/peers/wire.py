@@ -733,10 +733,12 @@ def _view(data: object) -> memoryview:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise _fail(Reason.BAD_TYPE, f"payload must be bytes-like, got {type(data).__name__}")
     view = memoryview(data)
-    if view.ndim != 1 or view.itemsize != 1:
+    if view.nbytes > MAX_PAYLOAD_BYTES:
+        raise _fail(Reason.OVERSIZED, f"{view.nbytes} B > {MAX_PAYLOAD_BYTES} B")
+    if not view.c_contiguous:
+        view = memoryview(view.tobytes())
+    elif view.ndim != 1 or view.format != "B":
         view = view.cast("B")
-    if len(view) > MAX_PAYLOAD_BYTES:
-        raise _fail(Reason.OVERSIZED, f"{len(view)} B > {MAX_PAYLOAD_BYTES} B")
     if len(view) < _HEADER.size:
         raise _fail(Reason.TRUNCATED, f"{len(view)} B < {_HEADER.size} B header")
     magic, version, _ = _HEADER.unpack_from(view, 0)

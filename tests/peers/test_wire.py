@@ -401,3 +401,10 @@ def test_peek_kind_checks_the_header():
     assert peek_kind(S.rng().encode()).value == "range"
     with pytest.raises(WireError):
         peek_kind(b"CG")
+
+
+def test_odd_buffers_are_handled():
+    import array
+    assert reason_of(memoryview(b"CG\x01\x01" * 10)[::2]) is Reason.BAD_MAGIC  # non-contiguous
+    assert reason_of(memoryview(array.array("d", [1.0, 2.0]))) is Reason.BAD_MAGIC
+    assert decode(memoryview(bytearray(S.clock().encode()))) == S.clock()
