@@ -12,7 +12,9 @@ For 1, 3 and 8 vehicles it measures physics steps per second and the real-time f
 * ``full SITL``: airborne in HOLD, each vehicle with its PX4-like autopilot: controller,
   socket polling and all default telemetry streams over UDP loopback.
 
-The physics timestep is the world default (2 ms, 500 Hz).
+The physics timestep is the world default (2 ms, 500 Hz).  Figures are computed from the
+process's CPU time (reproducible on a shared machine) and, for comparison, from wall time;
+each is the best of ``--repeat`` runs.
 """
 
 from __future__ import annotations
@@ -40,18 +42,37 @@ _HOVER_HEIGHT_M = 2.0
 
 @dataclass(frozen=True)
 class BenchResult:
+    """One case.  ``cpu_s`` is this process's CPU time (``time.process_time``): on a shared
+    machine it excludes the time other processes held the core, so it is the figure that
+    reproduces; ``wall_s`` is what a run took on the clock at the time."""
+
     n_vehicles: int
     case: str
     steps: int
     wall_s: float
+    cpu_s: float
 
     @property
     def steps_per_s(self) -> float:
-        return self.steps / self.wall_s
+        return self.steps / self.cpu_s
 
     @property
     def realtime_factor(self) -> float:
+        return self.steps * 0.002 / self.cpu_s
+
+    @property
+    def realtime_factor_wall(self) -> float:
         return self.steps * 0.002 / self.wall_s
+
+
+class _Timer:
+    def __enter__(self):
+        self.wall0, self.cpu0 = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall = time.perf_counter() - self.wall0
+        self.cpu = time.process_time() - self.cpu0
 
 
 def _airborne_world(n: int) -> World:
@@ -65,27 +86,27 @@ def _airborne_world(n: int) -> World:
     return world
 
 
-def _time_physics(world: World, steps: int) -> float:
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        world.step()
-    return time.perf_counter() - t0
+def _time_physics(world: World, steps: int) -> tuple[float, float]:
+    with _Timer() as t:
+        for _ in range(steps):
+            world.step()
+    return t.wall, t.cpu
 
 
-def _time_with_controller(world: World, steps: int) -> float:
+def _time_with_controller(world: World, steps: int) -> tuple[float, float]:
     ctrls = [CascadedController(world.config.airframe) for _ in range(world.n_vehicles)]
     targets = [world.position_enu_m(i) for i in range(world.n_vehicles)]
-    t0 = time.perf_counter()
-    for k in range(steps):
-        if k % 2 == 0:                                   # 250 Hz on a 500 Hz world
-            for i, c in enumerate(ctrls):
-                out = c.update_position(world.state(i), targets[i], 0.004)
-                world.set_motor_thrusts_n(i, out.motor_thrusts_n)
-        world.step()
-    return time.perf_counter() - t0
+    with _Timer() as t:
+        for k in range(steps):
+            if k % 2 == 0:                                   # 250 Hz on a 500 Hz world
+                for i, c in enumerate(ctrls):
+                    out = c.update_position(world.state(i), targets[i], 0.004)
+                    world.set_motor_thrusts_n(i, out.motor_thrusts_n)
+            world.step()
+    return t.wall, t.cpu
 
 
-def _time_full_sitl(n: int, steps: int) -> float:
+def _time_full_sitl(n: int, steps: int) -> tuple[float, float]:
     """Autopilots flown to a hover through MAVLink, then timed while holding."""
     world = World.build(n, grid_poses(n))
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)   # the "onboard computer"
@@ -110,15 +131,15 @@ def _time_full_sitl(n: int, steps: int) -> float:
                 ap.step(world.time_s)
             world.step()
             _drain(sink)
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            t = world.time_s
-            for ap in aps:
-                ap.step(t)
-            world.step()
-            if _ % 50 == 0:
-                _drain(sink)
-        return time.perf_counter() - t0
+        with _Timer() as timer:
+            for k in range(steps):
+                t = world.time_s
+                for ap in aps:
+                    ap.step(t)
+                world.step()
+                if k % 50 == 0:
+                    _drain(sink)
+        return timer.wall, timer.cpu
     finally:
         for ap in aps:
             ap.close()
@@ -136,29 +157,32 @@ def _drain(sock: socket.socket) -> None:
 def bench(counts=(1, 3, 8), steps: int = 2000, repeat: int = 3) -> list[BenchResult]:
     """Run every case for every vehicle count; each figure is the best of ``repeat`` runs
     (the build machine is shared: the best run is the least disturbed one)."""
-    def best(fn) -> float:
-        return min(fn() for _ in range(repeat))
+    def best(fn) -> tuple[float, float]:
+        runs = [fn() for _ in range(repeat)]
+        return min(r[0] for r in runs), min(r[1] for r in runs)
 
-    def physics(make) -> float:
+    def physics(make) -> tuple[float, float]:
         world = make()
         _time_physics(world, 100)                             # warm-up
         return _time_physics(world, steps)
 
     results = []
     for n in counts:
-        results.append(BenchResult(n, "physics, airborne", steps, best(lambda: physics(lambda: _airborne_world(n)))))
+        results.append(BenchResult(n, "physics, airborne", steps, *best(lambda: physics(lambda: _airborne_world(n)))))
         results.append(BenchResult(n, "physics, on ground", steps,
-                                   best(lambda: physics(lambda: World.build(n, grid_poses(n))))))
+                                   *best(lambda: physics(lambda: World.build(n, grid_poses(n))))))
         results.append(BenchResult(n, "+ controller (250 Hz)", steps,
-                                   best(lambda: _time_with_controller(_airborne_world(n), steps))))
-        results.append(BenchResult(n, "full SITL (MAVLink)", steps, best(lambda: _time_full_sitl(n, steps))))
+                                   *best(lambda: _time_with_controller(_airborne_world(n), steps))))
+        results.append(BenchResult(n, "full SITL (MAVLink)", steps, *best(lambda: _time_full_sitl(n, steps))))
     return results
 
 
 def _format(results: list[BenchResult]) -> str:
-    lines = [f"{'vehicles':>8}  {'case':<24} {'steps/s':>10} {'x real time':>12}"]
+    lines = [f"{'vehicles':>8}  {'case':<24} {'steps/s (cpu)':>14} {'x real time (cpu)':>18} "
+             f"{'x real time (wall)':>19}"]
     for r in results:
-        lines.append(f"{r.n_vehicles:>8}  {r.case:<24} {r.steps_per_s:>10.0f} {r.realtime_factor:>12.1f}")
+        lines.append(f"{r.n_vehicles:>8}  {r.case:<24} {r.steps_per_s:>14.0f} {r.realtime_factor:>18.1f} "
+                     f"{r.realtime_factor_wall:>19.1f}")
     return "\n".join(lines)
 
 
@@ -175,7 +199,8 @@ def _run(args) -> int:
     print(_format(results))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump([asdict(r) | {"steps_per_s": r.steps_per_s, "realtime_factor": r.realtime_factor}
+            json.dump([asdict(r) | {"steps_per_s": r.steps_per_s, "realtime_factor": r.realtime_factor,
+                                    "realtime_factor_wall": r.realtime_factor_wall}
                        for r in results], fh, indent=2)
     return 0
 
