@@ -23,7 +23,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from planner.peers.bus import DEFAULT_QOS, KindQoS, PeerBus
+from planner.peers.bus import DEFAULT_QOS, PeerBus
 from planner.peers.config import zenoh_config
 from planner.peers.wire import Kind, Plan, State, decode, message_time_s
 

@@ -11,8 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from planner.peers import (Health, Inbox, Kind, LeaderTwist, Mode, PeerBus, Plan, Reason,
-                           State, SwarmKeys, WireError)
+from planner.peers import Health, Inbox, Kind, Mode, PeerBus, Plan, Reason, SwarmKeys, WireError
 from tests.peers import samples as S
 from tests.peers.conftest import WAIT_S, matched_publisher, wait_alive
 
@@ -278,7 +277,7 @@ def test_inbox_honours_a_configured_leader():
     assert inbox.counters()["twist.rejected.not_leader"] == 1
 
 
-def test_status_carries_the_bus_counters(net):
+def test_status_carries_the_bus_counters():
     inbox = Inbox(SwarmKeys("alpha"))
     inbox.offer(Kind.PLAN, "cg/alpha/plan/2", b"junk")
     s = S.status()

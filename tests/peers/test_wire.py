@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from planner.peers import (DEFAULT_LIMITS, MAX_PAYLOAD_BYTES, SCHEMA_VERSION, Clock, Health,
+from planner.peers import (DEFAULT_LIMITS, MAX_PAYLOAD_BYTES, SCHEMA_VERSION, Clock,
                            LeaderTwist, Limits, Mode, Plan, Range, Reason, State, Status,
                            WireError, decode, is_fresh, message_time_s, plan_size_bytes)
 from planner.peers.wire import MAX_CONTROL_POINTS, peek_kind
