@@ -42,6 +42,7 @@ Transport (:mod:`planner.peers.bus`)::
         publish_clock(msg)            # ValueError if not ours, WireError if out of limits
     bus.latest_plan(id) / latest_plans() / latest_state(id) / latest_states() /
         latest_twist() / latest_statuses() / latest_clock() / drain_ranges(max_count=None)
+    bus.latest_fresh(kind, now_s, max_age_s, max_lead_s=None) -> dict[int, Message]
     bus.counters() -> dict[str, int]; bus.alive() -> frozenset[int]
     bus.on_message(cb, kinds=None); bus.on_presence(on_join=None, on_leave=None)
     bus.wait_until(predicate, timeout_s) -> bool

@@ -26,7 +26,7 @@ from planner.peers.config import zenoh_config
 from planner.peers.keys import SwarmKeys
 from planner.peers.wire import (DEFAULT_LIMITS, MAX_PAYLOAD_BYTES, MAX_VEHICLE_ID, Clock, Kind,
                                 LeaderTwist, Limits, Message, Plan, Range, Reason, State, Status,
-                                WireError, decode)
+                                WireError, decode, is_fresh)
 
 __all__ = ["LEADER_ID", "KindQoS", "DEFAULT_QOS", "Inbox", "PeerBus"]
 
@@ -235,6 +235,13 @@ class Inbox:
         kind = Kind(kind)
         with self._cond:
             return {s: m for (k, s), m in self._latest.items() if k is kind}
+
+    def latest_fresh(self, kind: Kind, now_s: float, max_age_s: float,
+                     max_lead_s: float | None = None) -> dict[int, Message]:
+        """Latest accepted message of ``kind`` per sender, keeping only those that
+        :func:`~planner.peers.wire.is_fresh` accepts at ``now_s`` (the receiver's clock)."""
+        return {s: m for s, m in self.latest_of(kind).items()
+                if is_fresh(m, now_s, max_age_s, max_lead_s)}
 
     def drain_ranges(self, max_count: int | None = None) -> list[Range]:
         """Remove and return queued ranges, oldest first."""
@@ -503,6 +510,11 @@ class PeerBus:
 
     def latest_clock(self) -> Clock | None:
         return self.inbox.latest(Kind.CLOCK, 0)  # type: ignore[return-value]
+
+    def latest_fresh(self, kind: Kind, now_s: float, max_age_s: float,
+                     max_lead_s: float | None = None) -> dict[int, Message]:
+        """Latest message of ``kind`` per sender, fresh at ``now_s`` (see ``is_fresh``)."""
+        return self.inbox.latest_fresh(kind, now_s, max_age_s, max_lead_s)
 
     def drain_ranges(self, max_count: int | None = None) -> list[Range]:
         return self.inbox.drain_ranges(max_count)

@@ -298,3 +298,12 @@ def test_huge_payloads_are_cut_off_without_losing_the_link(net):
     c = rx.counters()
     assert c["plan.rejected.oversized"] == 1 and c["plan.received"] == 2
     assert raw.info.peers_zid() != []
+
+
+def test_latest_fresh_filters_by_the_receivers_clock():
+    inbox = Inbox(SwarmKeys("alpha"))
+    inbox.offer(Kind.PLAN, "cg/alpha/plan/2", S.plan(vehicle_id=2, t_start_s=10.0).encode())
+    inbox.offer(Kind.PLAN, "cg/alpha/plan/3", S.plan(vehicle_id=3, t_start_s=12.0).encode())
+    assert set(inbox.latest_fresh(Kind.PLAN, now_s=12.5, max_age_s=1.0)) == {3}
+    assert set(inbox.latest_fresh(Kind.PLAN, now_s=12.5, max_age_s=3.0)) == {2, 3}
+    assert inbox.latest_fresh(Kind.PLAN, now_s=20.0, max_age_s=1.0) == {}
