@@ -228,7 +228,10 @@ def _as_id(name: str, v: object) -> int:
 def _as_float(name: str, v: object) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
         raise _fail(Reason.BAD_FIELD, f"{name} must be a float, got {type(v).__name__}")
-    fv = float(v)
+    try:
+        fv = float(v)
+    except OverflowError:
+        raise _fail(Reason.NON_FINITE, f"{name} overflows a float64") from None
     if not math.isfinite(fv):
         raise _fail(Reason.NON_FINITE, f"{name}={fv}")
     return fv
@@ -237,6 +240,8 @@ def _as_float(name: str, v: object) -> float:
 def _as_array(name: str, v: object, shape: tuple[int, ...] | None = None) -> np.ndarray:
     try:
         a = np.array(v, dtype=np.float64, copy=True)
+    except OverflowError:
+        raise _fail(Reason.NON_FINITE, f"{name} overflows a float64") from None
     except (TypeError, ValueError) as exc:
         raise _fail(Reason.BAD_FIELD, f"{name} is not a float array: {exc}") from None
     if shape is not None and a.shape != shape:

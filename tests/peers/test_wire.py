@@ -408,3 +408,15 @@ def test_odd_buffers_are_handled():
     assert reason_of(memoryview(b"CG\x01\x01" * 10)[::2]) is Reason.BAD_MAGIC  # non-contiguous
     assert reason_of(memoryview(array.array("d", [1.0, 2.0]))) is Reason.BAD_MAGIC
     assert decode(memoryview(bytearray(S.clock().encode()))) == S.clock()
+
+
+def test_constructors_reject_python_values_that_do_not_fit_a_float64():
+    with pytest.raises(WireError) as info:
+        Range(2, 3, 10**400, 1.0, 0.1)
+    assert info.value.reason is Reason.NON_FINITE
+    with pytest.raises(WireError) as info:
+        State(2, 1.0, [10**400, 0, 0, 0], np.eye(4))
+    assert info.value.reason is Reason.NON_FINITE
+    with pytest.raises(WireError) as info:
+        State(2, 1.0, ["a", 0, 0, 0], np.eye(4))
+    assert info.value.reason is Reason.BAD_FIELD
