@@ -10,7 +10,7 @@ socket and behaves, on the wire, like PX4 SITL's onboard/API link:
   free port, for tests);
 * HEARTBEAT (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, PX4 custom mode
   ``main << 16 | sub << 24``, armed bit 128 of base_mode);
-* COMMAND_LONG -> COMMAND_ACK for ARM_DISARM (400), DO_SET_MODE (176), NAV_TAKEOFF (22),
+* COMMAND_LONG (and COMMAND_INT, legacy SET_MODE) -> COMMAND_ACK for ARM_DISARM (400), DO_SET_MODE (176), NAV_TAKEOFF (22),
   NAV_LAND (21), SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512) and
   REQUEST_AUTOPILOT_CAPABILITIES (520); any other command is answered UNSUPPORTED;
 * PX4's offboard rules: switching to OFFBOARD is TEMPORARILY_REJECTED unless setpoints
@@ -406,6 +406,47 @@ class _Telemetry:
                    _euler_zyx(r), _quaternion_wxyz(r))
 
 
+@dataclass(frozen=True)
+class _Command:
+    """COMMAND_LONG, COMMAND_INT and the legacy SET_MODE, normalised to COMMAND_LONG's
+    fields (params 5-7 of COMMAND_INT are x, y, z; a relative-altitude frame's z is made
+    AMSL, as COMMAND_LONG's NAV_TAKEOFF carries it)."""
+
+    command: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    param5: float
+    param6: float
+    param7: float
+    target_system: int
+    target_component: int
+    src_system: int
+    src_component: int
+
+    @classmethod
+    def from_long(cls, m) -> _Command:
+        return cls(m.command, m.param1, m.param2, m.param3, m.param4, m.param5, m.param6,
+                   m.param7, m.target_system, m.target_component, m.get_srcSystem(),
+                   m.get_srcComponent())
+
+    @classmethod
+    def from_int(cls, m, home_amsl_m: float) -> _Command:
+        z = float(m.z)
+        if m.frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            z += home_amsl_m
+        return cls(m.command, m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), z,
+                   m.target_system, m.target_component, m.get_srcSystem(), m.get_srcComponent())
+
+    @classmethod
+    def from_set_mode(cls, m) -> _Command:
+        """SET_MODE (#11) is DO_SET_MODE with the custom mode packed; PX4 acks it as 176."""
+        main, sub = decode_px4_custom_mode(m.custom_mode)
+        return cls(mavlink.MAV_CMD_DO_SET_MODE, float(m.base_mode), float(main), float(sub),
+                   0.0, 0.0, 0.0, 0.0, m.target_system, 0, m.get_srcSystem(), m.get_srcComponent())
+
+
 class _DatagramWriter:
     """File-like object pymavlink's MAVLink.send() writes packets to."""
 
@@ -608,7 +649,11 @@ class Px4LikeAutopilot:
         if mtype == "SET_POSITION_TARGET_LOCAL_NED":
             self._handle_setpoint(msg)
         elif mtype == "COMMAND_LONG":
-            self._handle_command(msg)
+            self._handle_command(_Command.from_long(msg))
+        elif mtype == "COMMAND_INT":
+            self._handle_command(_Command.from_int(msg, self.config.home_amsl_m))
+        elif mtype == "SET_MODE":
+            self._handle_command(_Command.from_set_mode(msg))
         elif mtype == "HEARTBEAT":
             if not self._gcs_seen:
                 self._gcs_seen = True
@@ -688,7 +733,7 @@ class Px4LikeAutopilot:
                 and now - self._stream_start_s >= self.config.offboard_stream_required_s - 1e-9)
 
     # ------------------------------------------------------------------ commands
-    def _handle_command(self, msg) -> None:
+    def _handle_command(self, msg: _Command) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         self.stats.commands_received += 1
@@ -706,7 +751,7 @@ class Px4LikeAutopilot:
         if result != mavlink.MAV_RESULT_ACCEPTED:
             self.stats.commands_rejected += 1
         _log.debug("autopilot %d: command %d -> result %d", self.config.instance, cmd, result)
-        self._mav.command_ack_send(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self._mav.command_ack_send(cmd, result, 0, 0, msg.src_system, msg.src_component)
 
     def _cmd_arm_disarm(self, msg) -> int:
         if msg.param1 == 1.0:

@@ -350,3 +350,24 @@ def test_fast_telemetry_path_equals_the_matrix_path():
                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
         assert np.allclose(r_q, r, atol=1e-9)
+
+
+def test_command_int_and_legacy_set_mode_are_understood(sitl):
+    ls, ap = sitl
+    assert ls.until(lambda: "HEARTBEAT" in ls.client.last, 1.5)
+    mav = ls.client.mav
+    n = len(ls.client.acks)
+    mav.command_int_send(SYSID, 1, 0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 1, 0, 0, 0, 0, 0, 0)
+    assert ls.until(lambda: len(ls.client.acks) > n, 0.1) and ap.armed
+    # takeoff with a relative-altitude frame: z = 1.5 m above home
+    mav.command_int_send(SYSID, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_CMD_NAV_TAKEOFF,
+                         0, 0, 0, 0, math.nan, math.nan, 0, 0, 1.5)
+    assert ls.until(lambda: ap.mode == FlightMode.TAKEOFF, 0.1)
+    assert ls.client.acks[-1].result == mavlink.MAV_RESULT_ACCEPTED
+    assert ls.until(lambda: ap.mode == FlightMode.HOLD, 6.0)
+    assert abs(ls.world.position_enu_m(0)[2] - ap.home_enu_m[2] - 1.5) < 0.15
+    n = len(ls.client.acks)
+    mav.set_mode_send(SYSID, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4_custom_mode(4, 6))
+    assert ls.until(lambda: len(ls.client.acks) > n, 0.1)
+    assert ls.client.acks[-1].command == mavlink.MAV_CMD_DO_SET_MODE
+    assert ap.mode == FlightMode.LAND
