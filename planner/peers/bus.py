@@ -118,6 +118,7 @@ class Inbox:
     # ------------------------------------------------------------------ receiving
     def offer(self, kind: Kind, key: str, payload: bytes) -> Message | None:
         """Filter one received payload; return the accepted message or None (counted)."""
+        kind = Kind(kind)
         try:
             msg = self._check(kind, key, payload)
         except WireError as exc:
@@ -125,8 +126,7 @@ class Inbox:
             return None
         except Exception:  # a bug in the codec must not kill the Zenoh thread
             _log.exception("internal error decoding %s on %s", kind.value, key)
-            with self._cond:
-                self._counters[f"{kind.value}.rejected.internal_error"] += 1
+            self.count(f"{kind.value}.rejected.internal_error")
             return None
         with self._cond:
             rk = _replay_key(msg)
