@@ -135,11 +135,13 @@ class SitlFleet:
         world.step()
 
     def run(self, duration_s: float | None = None, realtime: bool = True,
-            should_stop: Callable[[], bool] | None = None, speed: float = 1.0) -> int:
+            should_stop: Callable[[], bool] | None = None, speed: float = 1.0,
+            on_step: Callable[[float], None] | None = None) -> int:
         """Step until ``duration_s`` of simulation time has passed (None: until
         ``should_stop()`` or KeyboardInterrupt).  With ``realtime`` the simulation is paced
         to ``speed`` x the wall clock (sleeping when ahead; when the CPU cannot keep up it
-        runs late rather than skipping physics).  Returns the number of steps taken."""
+        runs late rather than skipping physics).  ``on_step(sim_time_s)`` is called after
+        every physics step (radio sampling, recording).  Returns the number of steps."""
         world = self._require_world()
         if duration_s is not None and not (math.isfinite(duration_s) and duration_s >= 0):
             raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
@@ -154,6 +156,8 @@ class SitlFleet:
                 break
             self.step()
             steps += 1
+            if on_step is not None:
+                on_step(world.time_s)
             if realtime and steps % 5 == 0:      # pace every 10 ms of sim time
                 ahead = (world.time_s - t0_sim) / speed - (time.monotonic() - t0_wall)
                 if ahead > 0:

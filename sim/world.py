@@ -203,6 +203,17 @@ class World:
         """Centres of mass of all vehicles, shape (n, 3)."""
         return np.array([self.data.qpos[a:a + 3] for a in self._qpos_adr])
 
+    def poses(self) -> np.ndarray:
+        """Ground truth of all vehicles as an (n, 4) array: x, y, z (ENU, m) and yaw (rad),
+        the layout of :meth:`build`'s ``poses`` (for recording and for the radio)."""
+        out = np.empty((self._n, 4))
+        qpos = self.data.qpos
+        for i, a in enumerate(self._qpos_adr):
+            out[i, :3] = qpos[a:a + 3]
+            w, x, y, z = qpos[a + 3:a + 7]
+            out[i, 3] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return out
+
     def quaternion_wxyz(self, i: int) -> np.ndarray:
         """Rotation body FLU -> world ENU as (w, x, y, z)."""
         self._check_index(i)

@@ -57,7 +57,9 @@ def test_realtime_pacing_follows_the_wall_clock():
     cfg = FleetConfig(n_vehicles=1, local_port_base=0, remote_port_base=9)   # discard port
     with SitlFleet(cfg) as fleet:
         t0 = time.monotonic()
-        fleet.run(0.3, realtime=True)
+        seen = []
+        fleet.run(0.3, realtime=True, on_step=seen.append)
+        assert len(seen) == 150 and seen[-1] == pytest.approx(0.3)
         assert time.monotonic() - t0 >= 0.29
         assert fleet.time_s == pytest.approx(0.3, abs=fleet.world.timestep_s)
 

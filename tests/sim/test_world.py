@@ -97,6 +97,7 @@ def test_state_frames_yaw_and_body_velocity():
     assert np.allclose(st.velocity_body_flu_m_s, [1.0, 0.0, 0.0], atol=1e-12)
     assert np.allclose(st.velocity_heading_flu_m_s, [1.0, 0.0, 0.0], atol=1e-12)
     assert np.allclose(st.position_enu_m, [1.0, 2.0, 1.0 + DEFAULT_AIRFRAME.rest_height_m])
+    assert np.allclose(world.poses(), [[1.0, 2.0, 1.0 + DEFAULT_AIRFRAME.rest_height_m, math.pi / 2]])
 
 
 @pytest.mark.parametrize("n, poses, message", [
