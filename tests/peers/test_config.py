@@ -94,9 +94,15 @@ def _exchange_one_plan(tx: PeerBus, rx: PeerBus) -> None:
 
 def test_a_config_file_is_used_as_written_and_keywords_override_it(tmp_path):
     port = free_port()
-    path = _file(tmp_path, "swarm.json5", {
-        "mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "scouting": {"multicast": {"enabled": False}}})
+    path = tmp_path / "swarm.json5"
+    path.write_text(f"""
+    // a JSON5 file as a user writes it: comments, unquoted keys, trailing commas
+    {{
+      mode: 'peer',
+      listen: {{ endpoints: ['tcp/127.0.0.1:{port}'], }},
+      scouting: {{ multicast: {{ enabled: false }} }},
+    }}
+    """)
     conf = zenoh_config(config_file=path)
     assert json.loads(conf.get_json("listen/endpoints")) == [f"tcp/127.0.0.1:{port}"]
     overridden = zenoh_config(config_file=path, connect=["tcp/127.0.0.1:1"])
