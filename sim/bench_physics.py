@@ -27,7 +27,6 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 
-import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim.autopilot import AutopilotConfig, FlightMode, Px4LikeAutopilot

@@ -188,7 +188,7 @@ def test_offboard_loss_falls_back_to_hold_and_the_vehicle_stops(sitl):
     Bound on the stop: the hold point is the position at the switch; braking from 1 m/s
     through the position loop (1 1/s) over the velocity loop (time constant ~0.65 s) carries
     the vehicle past it by about v * 0.65 s ~ 0.65 m at most (critically damped cascade,
-    measured ~0.35 m), and brings it back; 5 s later (> 5 time constants of the
+    measured 0.39 m), and brings it back; 5 s later (> 5 time constants of the
     position loop) it is within 0.1 m of the hold point and slower than 0.05 m/s.
     """
     ls, ap = sitl
