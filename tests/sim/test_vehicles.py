@@ -42,9 +42,8 @@ def test_fleet_answers_on_px4_style_consecutive_ports():
         cfg = FleetConfig(n_vehicles=3, local_port_base=0, remote_port_base=clients[0].port)
         with SitlFleet(cfg) as fleet:
             assert len(set(fleet.local_ports)) == 3
-            fleet.run(1.1, realtime=False)
+            fleet.run(0.5, realtime=False, on_step=lambda t: [c.poll() for c in clients])
             for k, c in enumerate(clients):
-                c.poll()
                 hb = c.last["HEARTBEAT"]
                 assert hb.get_srcSystem() == k + 1
                 assert c.peer == ("127.0.0.1", fleet.local_ports[k])
