@@ -72,3 +72,33 @@ def test_vehicles_subcommand_runs_and_rejects_bad_input(capsys):
     assert "vehicle 1: sysid 2" in out and "simulated 0.20 s" in out
     assert dispatch("cg-sim", "test", ("sim.vehicles",), ["vehicles", "--robots", "0"]) == 2
     assert "--robots must be >= 1" in capsys.readouterr().err
+
+
+def test_eight_vehicle_fleet_takes_off_over_mavlink_and_holds():
+    """One client commands all eight autopilots (system ids 1..8) on their own ports."""
+    import math
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from sim.autopilot import FlightMode
+
+    client = ScriptedClient()
+    try:
+        cfg = FleetConfig(n_vehicles=8, local_port_base=0, remote_port_base=client.port)
+        # every autopilot sends to remote_port_base + k: only vehicle 0's telemetry reaches
+        # the client; commands go to each autopilot's own port
+        with SitlFleet(cfg) as fleet:
+            fleet.run(0.1, realtime=False)
+            for k, port in enumerate(fleet.local_ports):
+                client.peer = ("127.0.0.1", port)
+                client.command(k + 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+                client.command(k + 1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan,
+                               math.nan, math.nan)
+            fleet.run(5.0, realtime=False, on_step=lambda t: client.poll())
+            assert all(ap.armed and ap.mode == FlightMode.HOLD for ap in fleet.autopilots)
+            poses = fleet.world.poses()
+            homes = np.array([ap.home_enu_m for ap in fleet.autopilots])
+            assert np.allclose(poses[:, 2] - homes[:, 2], 2.5, atol=0.15)
+            assert np.allclose(poses[:, :2], homes[:, :2], atol=0.05)
+    finally:
+        client.close()
