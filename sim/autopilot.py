@@ -10,9 +10,10 @@ socket and behaves, on the wire, like PX4 SITL's onboard/API link:
   free port, for tests);
 * HEARTBEAT (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, PX4 custom mode
   ``main << 16 | sub << 24``, armed bit 128 of base_mode);
-* COMMAND_LONG (and COMMAND_INT, legacy SET_MODE) -> COMMAND_ACK for ARM_DISARM (400), DO_SET_MODE (176), NAV_TAKEOFF (22),
-  NAV_LAND (21), SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512) and
-  REQUEST_AUTOPILOT_CAPABILITIES (520); any other command is answered UNSUPPORTED;
+* COMMAND_LONG (and COMMAND_INT, legacy SET_MODE) -> COMMAND_ACK for ARM_DISARM (400),
+  DO_SET_MODE (176), NAV_TAKEOFF (22), NAV_LAND (21), SET_MESSAGE_INTERVAL (511),
+  REQUEST_MESSAGE (512) and REQUEST_AUTOPILOT_CAPABILITIES (520); any other command is
+  answered UNSUPPORTED;
 * PX4's offboard rules: switching to OFFBOARD is TEMPORARILY_REJECTED unless setpoints
   have streamed at > 2 Hz for the last ~1 s; in OFFBOARD a gap longer than COM_OF_LOSS_T
   (1 s) falls back to HOLD (AUTO_LOITER) at the current position;
@@ -42,8 +43,8 @@ Deviations from PX4 worth knowing (all documented in docs/sim.md):
 * Body-frame (frame 8) velocity setpoints are rotated into the world continuously by the
   integrated yaw setpoint, with the matching centripetal acceleration fed forward; PX4
   rotates once at reception by the current yaw.  Both agree at reception instants.
-* State estimation is ground truth; there is no GPS/global position, no parameters
-  protocol and no mission protocol.
+* State estimation is ground truth (no sensor noise); there is no parameter, mission or
+  geofence protocol, and no RC modes (POSCTL, ALTCTL, MANUAL).
 """
 
 from __future__ import annotations
