@@ -341,7 +341,7 @@ class ZohGroupStep:
     :func:`planner.model.leader_frame_step` robot by robot.
     """
 
-    __slots__ = ("n_f", "d_i", "d_1", "rt", "dyaw")
+    __slots__ = ("n_f", "d_i", "d_1", "rt", "dyaw", "_one")
 
     def __init__(self, inputs, dt_s: float):
         inputs = np.asarray(inputs, dtype=float)
@@ -351,8 +351,14 @@ class ZohGroupStep:
         self.d_1 = np.array(zoh_body_displacement(u_1[0], u_1[1], u_1[2], u_1[3], dt_s), dtype=float)
         self.rt = rot_z(u_1[3] * dt_s).T
         self.dyaw = (u_f[:, 3] - u_1[3]) * dt_s
+        self._one = None
+        if self.n_f == 1:
+            self._one = (*self.d_i[0].tolist(), *self.d_1.tolist(), float(self.rt[0, 0]),
+                         float(self.rt[0, 1]), float(self.dyaw[0]))
 
     def __call__(self, x) -> tuple[np.ndarray, np.ndarray]:
+        if self.n_f == 1:
+            return self._call_one(x)
         xs = np.asarray(x, dtype=float).reshape(self.n_f, KAPPA)
         c, s = np.cos(xs[:, 3]), np.sin(xs[:, 3])
         d_i = self.d_i
@@ -375,6 +381,24 @@ class ZohGroupStep:
             F[o:o + 3, o + 3] = rt @ dcol[k]
             F[o + 3, o + 3] = 1.0
         return out.reshape(-1), F
+
+
+    def _call_one(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Scalar fast path for one follower (the decentralized filter)."""
+        px, py, pz, yaw = (x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x])
+        dx, dy, dz, d1x, d1y, d1z, ca, sa, dyaw = self._one
+        c, s = math.cos(yaw), math.sin(yaw)
+        mx = px + c * dx - s * dy - d1x
+        my = py + s * dx + c * dy - d1y
+        mz = pz + dz - d1z
+        cx, cy = -s * dx - c * dy, c * dx - s * dy
+        yaw_n = (yaw + dyaw + math.pi) % (2.0 * math.pi) - math.pi
+        x_next = np.array([ca * mx + sa * my, -sa * mx + ca * my, mz, yaw_n])
+        F = np.array([[ca, sa, 0.0, ca * cx + sa * cy],
+                      [-sa, ca, 0.0, -sa * cx + ca * cy],
+                      [0.0, 0.0, 1.0, 0.0],
+                      [0.0, 0.0, 0.0, 1.0]])
+        return x_next, F
 
 
 def group_step(x, inputs, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -908,13 +932,21 @@ class DecentralizedEKF(_FilterBase):
         self.robot = int(robot)
 
     def _batch_starts(self) -> list[np.ndarray]:
-        """The 4-state batch is cheap: also start from the prior with the yaw turned by
-        +-pi/2 and pi, so that a wrong basin of the range-only problem is left."""
+        """Extra starts of the batch solve: the prior mean with the yaw turned by +-pi/2 and pi
+        for the first two (short, cheap) solves, so that a wrong basin of the range-only
+        problem is left early; later solves start from the previous MAP and the prior mean."""
         out = []
-        for dyaw in (0.5 * np.pi, np.pi, -0.5 * np.pi):
-            x = self._x_start.copy()
-            x[3] = wrap_angle(x[3] + dyaw)
-            out.append(x)
+        if self.n_batch_solves < 2:
+            for dyaw in (0.5 * np.pi, np.pi, -0.5 * np.pi):
+                x = self._x_start.copy()
+                x[3] = wrap_angle(x[3] + dyaw)
+                out.append(x)
+            if self._x0_map is not None:
+                out.append(self._x0_map + 0.0)
+                for dyaw in (0.5 * np.pi, np.pi, -0.5 * np.pi):
+                    x = self._x0_map.copy()
+                    x[3] = wrap_angle(x[3] + dyaw)
+                    out.append(x)
         if self._x0_map is not None:
             out.append(self._x_start.copy())
         return out

@@ -192,48 +192,70 @@ def _time_call(fn, n_rep: int) -> float:
 
 
 def bench(n_rep: int = 300, seed: int = 0) -> list[dict]:
-    """Microseconds per step (predict + iterated update) of the filters."""
+    """Microseconds per filter step (predict + update of one period's ranges).
+
+    "steady state" is the filter after its initialization (first-estimate Jacobians, one
+    update iteration); "initialization" is the iterated update (5 iterations) used before
+    the batch solves; the batch solve itself is timed once for 8 robots and an 8 s history.
+    """
     rng = np.random.default_rng(seed)
-    cfg = EstimationConfig(d_up_m=np.inf)
+    cfg = EstimationConfig(d_up_m=np.inf, batch_times_s=())
     rows = []
     for n_nbr in (2, 7):
-        n = n_nbr + 1  # follower 1 sees the leader and n_nbr-1 followers... all others
-        q0 = random_formation(rng, n + 1)
+        # follower 1 with the leader and n_nbr - 1 other followers as neighbours
+        q0 = random_formation(rng, n_nbr + 1)
         x = leader_frame_state(q0)
-        f = DecentralizedEKF(1, x[0], config=cfg)
-        u = rng.uniform(-1, 1, (n + 1, 4))
+        u = rng.uniform(-1, 1, (n_nbr + 1, 4))
         meas = [RangeMeasurement(float(np.linalg.norm(q0[1, :3] - q0[j, :3])), j,
-                                 None if j == 0 else x[j - 1], None if j == 0 else cfg.p0())
-                for j in range(n_nbr) for _ in (0, 1)]
-        meas = [RangeMeasurement(float(np.linalg.norm(q0[1, :3] - q0[j, :3])), j,
-                                 None if j == 0 else x[j - 1], None if j == 0 else cfg.p0())
+                                 None if j == 0 else x[j - 1], None if j == 0 else 0.1 * cfg.p0())
                 for j in [0] + list(range(2, n_nbr + 1)) for _ in (0, 1)]
-        state0 = (f.x.copy(), f.P.copy(), f.t_s)
+        for phase in ("steady state", "initialization"):
+            f = DecentralizedEKF(1, x[0], config=cfg)
+            if phase == "steady state":
+                f._x_lin = f.x.copy()
+            state0 = (f.x.copy(), f.P.copy(), f.t_s)
 
-        def step():
-            f.x, f.P, f.t_s = state0[0].copy(), state0[1].copy(), state0[2]
-            f.predict(u[1], u[0], 0.0 + cfg.ts_s)
-            f.t_s = state0[2]
-            f.update(meas)
+            def step(f=f, state0=state0, u=u, meas=meas):
+                f.x, f.P, f.t_s = state0[0].copy(), state0[1].copy(), state0[2] - cfg.ts_s
+                f.predict(u[1], u[0])
+                f.update(meas)
 
-        rows.append({"case": f"decentralized, {n_nbr} neighbours ({2 * n_nbr} ranges)",
-                     "us_per_step": _time_call(step, n_rep)})
+            rows.append({"case": f"decentralized, {n_nbr} neighbours ({2 * n_nbr} ranges), {phase}",
+                         "us_per_step": _time_call(step, n_rep)})
     n = 8
-    q0 = random_formation(rng, n)
+    q0 = random_formation(rng, n, r_min=2.0, r_max=6.0)
     x = leader_frame_state(q0)
-    c = CentralizedEKF(n, x, config=cfg)
     u = rng.uniform(-1, 1, (n, 4))
     pairs, d = measure_ranges(rng, q0, 0.0)
-    state0 = (c.x.copy(), c.P.copy(), c.t_s)
+    for phase in ("steady state", "initialization"):
+        c = CentralizedEKF(n, x, config=cfg)
+        if phase == "steady state":
+            c._x_lin = c.x.copy()
+        state0 = (c.x.copy(), c.P.copy(), c.t_s)
 
-    def cstep():
-        c.x, c.P = state0[0].copy(), state0[1].copy()
-        c.predict(u)
-        c.t_s = state0[2]
-        c.update(pairs, d)
+        def cstep(c=c, state0=state0):
+            c.x, c.P, c.t_s = state0[0].copy(), state0[1].copy(), state0[2] - cfg.ts_s
+            c.predict(u)
+            c.update(pairs, d)
 
-    rows.append({"case": f"centralized, {n} robots ({len(d)} ranges, 28 states)",
-                 "us_per_step": _time_call(cstep, max(20, n_rep // 5))})
+        rows.append({"case": f"centralized, {n} robots ({len(d)} ranges, 28 states), {phase}",
+                     "us_per_step": _time_call(cstep, max(10, n_rep // 5))})
+    # one batch solve: 8 robots, 8 s of history
+    cfg_b = EstimationConfig(d_up_m=np.inf, batch_times_s=(8.0,))
+    k_steps = int(round(8.0 / cfg_b.ts_s))
+    inputs = random_inputs(rng, n, k_steps, cfg_b.ts_s)
+    q_all = propagate_global(q0, inputs, cfg_b.ts_s)
+    c = CentralizedEKF(n, x + rng.normal(size=x.shape) * np.sqrt(cfg_b.p0_diag), config=cfg_b)
+    elapsed = 0.0
+    for k in range(k_steps):
+        c.predict(inputs[k])
+        pk, dk = measure_ranges(rng, q_all[k + 1], cfg_b.r_m2)
+        t0 = time.perf_counter()
+        c.update(pk, dk)
+        if k == k_steps - 1:
+            elapsed = time.perf_counter() - t0
+    rows.append({"case": "centralized, 8 robots: step with the batch solve of an 8 s history",
+                 "us_per_step": elapsed * 1e6})
     return rows
 
 
