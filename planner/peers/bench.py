@@ -200,6 +200,32 @@ def _frozen(child: _Child, port: int, n: int) -> dict:
             "link_still_up": still_linked}
 
 
+def _frozen_at_rate(child: _Child, port: int, rate_hz: float, limit_s: float) -> dict:
+    """States at ``rate_hz`` (and a plan every 10th) to a SIGSTOPped receiver: the longest
+    put, and when the sender's presence view drops the frozen vehicle (lease expiry)."""
+    bus = _sender(port, DEFAULT_QOS[Kind.PLAN].congestion_control)
+    left: list[float] = []
+    bus.on_presence(on_leave=lambda vid: left.append(time.monotonic()) if vid == 3 else None)
+    try:
+        child.ask("ready?")
+        child.proc.send_signal(signal.SIGSTOP)
+        t_stop = time.monotonic()
+        worst, i = 0.0, 0
+        while not left and time.monotonic() - t_stop < limit_s:
+            t0 = time.perf_counter()
+            bus.publish_state(_state(time.monotonic()))
+            if i % 10 == 0:
+                bus.publish_plan(_plan(i + 1))
+            worst = max(worst, time.perf_counter() - t0)
+            i += 1
+            time.sleep(max(0.0, 1.0 / rate_hz - (time.perf_counter() - t0)))
+    finally:
+        child.proc.send_signal(signal.SIGCONT)
+        bus.close()
+    return {"rate_hz": rate_hz, "states_sent": i, "longest_put_ms": worst * 1e3,
+            "frozen_peer_dropped_after_s": (left[0] - t_stop) if left else None}
+
+
 def _codec(reps: int = 20000) -> dict:
     plan, state = _plan(1), _state(1.0)
     res = {}
@@ -245,7 +271,9 @@ def main(argv: list[str] | None = None) -> int:
         results["latency"] = [_latency(child, port, args.latency, args.period, k)
                               for k in (Kind.STATE, Kind.PLAN)]
         if args.frozen:
-            results["frozen_receiver_block"] = _frozen(child, port, args.frozen)
+            results["frozen_receiver_at_50hz"] = _frozen_at_rate(child, port, 50.0, 20.0)
+            child.ask("reset")
+            results["frozen_receiver_burst_block"] = _frozen(child, port, args.frozen)
     finally:
         child.close()
     results["loadavg_1min_after"] = os.getloadavg()[0]
