@@ -68,6 +68,7 @@ __all__ = [
     "CentralPlanner",
     "predict_poses",
     "spanning_tree",
+    "local_view",
     "decentralized_round",
 ]
 
@@ -234,6 +235,28 @@ def spanning_tree(positions_m, d_up_m: float = D_UP_M) -> dict[int, int]:
                     nxt.append(j)
         frontier = nxt
     return parent
+
+
+def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
+               prior_infos_z: dict | None = None, d_comm_m: float = D_UP_M) -> list[NeighbourInfo]:
+    """Robot i's 1-hop view at planning time: the robots within communication range.
+
+    ``poses0`` (N, 4): poses at t in the fixed frame (leader: zeros, others: estimates);
+    ``plans``: latest plan per robot (missing or None: predicted to hover); ``inv_noise``:
+    (N, N) from planner.gramian.inverse_noise_pairs; ``parent``: connectivity tree
+    (:func:`spanning_tree`); ``prior_infos_z``: P~_j^-1 per robot (for the leader's objective).
+    """
+    poses0 = np.asarray(poses0, dtype=float)
+    d = np.linalg.norm(poses0[:, :3] - poses0[i, :3], axis=1)
+    out = []
+    for j in np.argsort(d):
+        j = int(j)
+        if j == i or d[j] > d_comm_m:
+            continue
+        tree = parent.get(i) == j or parent.get(j) == i
+        out.append(NeighbourInfo(j, poses0[j], plans.get(j), float(inv_noise[i, j]), tree,
+                                 None if prior_infos_z is None else prior_infos_z.get(j)))
+    return out
 
 
 class _Params:
@@ -427,9 +450,11 @@ def _constraint_block(own_cols, nbr_cols, h, cfg):
     satisfied): ``d - (yl + L h / 4)`` and ``keep_within - d``.
 
     Per-sample rows keep the Hessian of the Lagrangian sparse (an aggregated soft minimum
-    couples every sample with every other one).
+    couples every sample with every other one).  Sample 0 is the present, which no decision
+    can change, so it is left out (otherwise robots found too close would make every
+    problem infeasible).
     """
-    d = _distance(own_cols, nbr_cols)
+    d = _distance(own_cols, nbr_cols)[1:]
     required = cfg.collision_m + cfg.max_closing_speed_m_s * h / 4.0
     return [d - required, cfg.keep_within_m - d]
 
@@ -587,7 +612,8 @@ class _Solver:
         elapsed = time.perf_counter() - start
         stats = solver.stats()
         status = _status_from(stats)
-        c_opt = np.asarray(sol["x"]).ravel()[:built.n_c]
+        # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor); the plan must honour the box
+        c_opt = np.clip(np.asarray(sol["x"]).ravel()[:built.n_c], lbc, ubc)
         metric0 = float(built.objective_fn(c0, p))
         per = KAPPA * cfg.n_ctrl
         if status.accepted and np.all(np.isfinite(c_opt)):
@@ -652,6 +678,7 @@ class LocalPlanner(_Solver):
         if self.role is Role.FOLLOWER:
             values["prior"] = _check_finite("own_prior_info_z", own_prior_info_z, (KAPPA, KAPPA))
         lbg = []
+        n_con = cfg.n_samples - 1
         far = np.tile(pose0[:3] + np.array([1e3, 0.0, 0.0]), (cfg.n_samples, 1))
         for k in range(self.n_slots):
             if k < len(neighbours):
@@ -663,7 +690,7 @@ class LocalPlanner(_Solver):
                 poses = predict_poses(nb_pose0, nb.plan, t0_s, horizon_s, cfg.n_steps)
                 values.update({f"active{k}": 1.0, f"inv_noise{k}": inv_noise,
                                f"pos{k}": poses[:, :3]})
-                lbg += [0.0] * cfg.n_samples + [0.0 if nb.tree_edge else -np.inf] * cfg.n_samples
+                lbg += [0.0] * n_con + [0.0 if nb.tree_edge else -np.inf] * n_con
                 if self.role is Role.LEADER:
                     prior_j = np.eye(KAPPA) * 0.0 if nb.prior_info_z is None else \
                         _check_finite(f"neighbours[{k}].prior_info_z", nb.prior_info_z, (KAPPA, KAPPA))
@@ -671,7 +698,7 @@ class LocalPlanner(_Solver):
                                    f"prior{k}": prior_j})
             else:
                 values.update({f"active{k}": 0.0, f"inv_noise{k}": 0.0, f"pos{k}": far})
-                lbg += [-np.inf] * (2 * cfg.n_samples)
+                lbg += [-np.inf] * (2 * n_con)
                 if self.role is Role.LEADER:
                     values.update({f"ref{k}": np.zeros(KAPPA), f"phi{k}": np.eye(KAPPA),
                                    f"prior{k}": np.eye(KAPPA)})
@@ -732,8 +759,8 @@ class CentralPlanner(_Solver):
         edges = {tuple(sorted(e)) for e in tree_edges}
         for i in range(n):
             for j in range(i + 1, n):
-                lbg += [0.0] * self.cfg.n_samples \
-                    + [0.0 if (i, j) in edges else -np.inf] * self.cfg.n_samples
+                n_con = self.cfg.n_samples - 1
+                lbg += [0.0] * n_con + [0.0 if (i, j) in edges else -np.inf] * n_con
         return values, np.asarray(lbg, dtype=float)
 
     def metric(self, control_points: Sequence, horizon_s, poses0, prior_info_z, inv_noise) -> float:

@@ -1,0 +1,184 @@
+"""Problem 1 solvers: improvement, constraints on a finer grid, gradients, decentralized vs
+centralized, and the keep-the-previous-plan rule."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from planner import gramian as gm
+from planner import optimize as op
+from planner.model import leader_frame_state, propagate_global
+from planner.spline import InputSpline
+
+TS = 0.05
+R_INTENSITY = 0.3 * TS * TS
+P0 = np.diag([0.4, 0.4, 0.4, 0.3])
+TF = 15.0
+CFG = op.PlannerConfig(max_wall_time_s=20.0)   # tests check results, not speed (shared CPU)
+
+
+def scenario(seed, n=3):
+    """Robots within 4.5 m of the leader, random initial-guess plans with |u| <= 1."""
+    rng = np.random.default_rng(seed)
+    q = np.zeros((n, 4))
+    for k in range(1, n):
+        r, a = rng.uniform(2.0, 4.0), rng.uniform(-np.pi, np.pi)
+        q[k] = (r * np.cos(a), r * np.sin(a), rng.uniform(-0.5, 0.5), rng.uniform(-np.pi, np.pi))
+    plans = {k: InputSpline(0.0, TF, rng.uniform(-1, 1, (4, CFG.n_ctrl))) for k in range(n)}
+    return q, plans
+
+
+def follower_problem(q, plans, i=1):
+    inv = gm.inverse_noise_pairs(R_INTENSITY, q.shape[0])
+    parent = op.spanning_tree(q[:, :3])
+    priors = {j: gm.prior_info_z(P0, q[j, 3]) for j in range(1, q.shape[0])}
+    nbrs = op.local_view(i, q, plans, inv, parent, priors)
+    return nbrs, priors
+
+
+def numpy_block_and_min_distance(q, own_plan, nbrs, i, fine=1):
+    """Robot i's G~c block with the numpy Gramian path, and min distance on a grid
+    ``fine`` times finer than the optimizer's (inputs: the continuous splines)."""
+    k_steps = CFG.n_steps * fine
+    h = TF / k_steps
+    robots = [i] + [nb.vehicle_id for nb in nbrs]
+    plans = [own_plan] + [nb.plan for nb in nbrs]
+    u = np.stack([p.zoh_inputs(h, k_steps) for p in plans], axis=1)
+    poses0 = np.stack([q[i]] + [nb.pose0 for nb in nbrs])
+    poses, w = gm.sample_trajectory(poses0, u, h)
+    diag, _ = gm.constructability_block_row(
+        poses[:, 0], {k: poses[:, k] for k in range(1, len(robots))}, w,
+        {k: nbrs[k - 1].inv_noise for k in range(1, len(robots))},
+        prior_info_z_own=gm.prior_info_z(P0, q[i, 3]))
+    dist = np.linalg.norm(poses[:, 1:, :3] - poses[:, :1, :3], axis=-1)
+    return diag, dist.min(), u
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_local_same_improves_objective_and_shrinks_predicted_uncertainty(seed):
+    q, plans = scenario(seed)
+    nbrs, priors = follower_problem(q, plans)
+    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2, op.Objective.SAME)
+    res = planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
+    assert res.status.accepted, res.message
+    assert res.objective > res.objective_initial
+    before, _, _ = numpy_block_and_min_distance(q, plans[1], nbrs, 1)
+    after, dmin, u = numpy_block_and_min_distance(q, res.plan, nbrs, 1, fine=10)
+    # predicted P(tf) block: the inverse of robot 1's optimized block
+    assert np.linalg.eigvalsh(np.linalg.inv(after))[-1] < np.linalg.eigvalsh(np.linalg.inv(before))[-1]
+    # the CasADi objective is the numpy Gramian's metric (same discretization: fine=1)
+    same_grid, _, _ = numpy_block_and_min_distance(q, res.plan, nbrs, 1)
+    from planner.metrics import generalized_mean_min
+    assert res.objective == pytest.approx(generalized_mean_min(same_grid, CFG.p), rel=1e-6)
+    # bounds and collision hold on a grid ten times finer than the optimizer's
+    assert np.all(np.abs(u) <= 1.0 + 1e-9)
+    assert dmin >= CFG.collision_m
+
+
+def test_gradients_of_every_objective_match_finite_differences():
+    q, plans = scenario(4)
+    nbrs, priors = follower_problem(q, plans)
+    rng = np.random.default_rng(0)
+    cases = []
+    for role, objective, own_nbrs in [(op.Role.FOLLOWER, op.Objective.SAME, nbrs),
+                                      (op.Role.FOLLOWER, op.Objective.TRACE, nbrs),
+                                      (op.Role.LEADER, op.Objective.SAME,
+                                       follower_problem(q, plans, i=0)[0])]:
+        planner = op.LocalPlanner(CFG, role, 2, objective)
+        pose = np.zeros(4) if role is op.Role.LEADER else q[1]
+        values, _ = planner.parameters(0.0, TF, pose, priors[1], own_nbrs)
+        cases.append((planner.built, planner.built.params.pack(values), 4 * CFG.n_ctrl))
+    central = op.CentralPlanner(CFG, 3)
+    inv = gm.inverse_noise_pairs(R_INTENSITY, 3)
+    prior = gm.NumpyOps.block_diag([priors[1], priors[2]])
+    values, _ = central.parameters(TF, q, prior, inv, [])
+    cases.append((central.built, central.built.params.pack(values), 12 * CFG.n_ctrl))
+    for built, p, n_c in cases:
+        c = ca.SX.sym("c", n_c)
+        grad = ca.Function("g", [c], [ca.gradient(built.objective_fn(c, p), c)])
+        x = rng.uniform(-0.8, 0.8, n_c)
+        g = np.asarray(grad(x)).ravel()
+        f = lambda v: float(built.objective_fn(v, p))  # noqa: E731
+        eps = 1e-6
+        fd = np.array([(f(x + eps * e) - f(x - eps * e)) / (2 * eps) for e in np.eye(n_c)])
+        # central differences: truncation O(eps^2 f''') and rounding O(1e-16 |f| / eps)
+        assert np.allclose(g, fd, rtol=1e-4, atol=1e-6 * max(1.0, abs(f(x))))
+
+
+def test_decentralized_same_reaches_fraction_of_centralized_lambda_min():
+    """3 robots, same start: exact lambda_min of the whole G~c(-inf, tf) (numpy path)."""
+    q, plans = scenario(7)
+    n = 3
+    inv = gm.inverse_noise_pairs(R_INTENSITY, n)
+    parent = op.spanning_tree(q[:, :3])
+    priors = {j: gm.prior_info_z(P0, q[j, 3]) for j in range(1, n)}
+    prior_x = np.linalg.inv(np.kron(np.eye(n - 1), P0))
+
+    def exact_lambda_min(plan_list):
+        h = TF / (10 * CFG.n_steps)
+        u = np.stack([p.zoh_inputs(h, 10 * CFG.n_steps) for p in plan_list], axis=1)
+        return np.linalg.eigvalsh(gm.constructability_gramian(q, u, h, noise_var=R_INTENSITY,
+                                                              prior_info=prior_x))[0]
+
+    planners = {i: op.LocalPlanner(CFG, op.Role.LEADER if i == 0 else op.Role.FOLLOWER, n - 1,
+                                   op.Objective.SAME) for i in range(n)}
+
+    def solve_one(i, current):
+        nbrs = op.local_view(i, q, current, inv, parent, priors)
+        return planners[i].solve(0.0, TF, q[i], priors.get(i), nbrs, initial=current[i],
+                                 warm=False)
+    decentral, rounds = op.decentralized_round(solve_one, plans, range(n), jacobi=False,
+                                               max_rounds=3)
+    central = op.CentralPlanner(op.PlannerConfig(max_wall_time_s=120.0), n)
+    prior_z = gm.NumpyOps.block_diag([priors[1], priors[2]])
+    res, central_plans = central.solve(0.0, TF, q, prior_z, inv, [(p, c) for c, p in parent.items()],
+                                       initial=[plans[i] for i in range(n)], warm=False)
+    assert res.status.accepted
+    lam_random = exact_lambda_min([plans[i] for i in range(n)])
+    lam_dec = exact_lambda_min([decentral[i] for i in range(n)])
+    lam_cen = exact_lambda_min(central_plans)
+    assert lam_cen > lam_random and lam_dec > lam_random
+    # measured on seed 7: decentralized SAME reaches 0.54 of the centralized optimum's lambda_min
+    print(f'lambda_min: random {lam_random:.1f} decentralized SAME {lam_dec:.1f} central {lam_cen:.1f}')
+    assert lam_dec >= 0.45 * lam_cen
+
+
+def test_timeout_keeps_previous_plan_and_says_so():
+    q, plans = scenario(3)
+    nbrs, priors = follower_problem(q, plans)
+    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
+    first = planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
+    assert first.status.accepted
+    hurried = op.LocalPlanner(op.PlannerConfig(max_wall_time_s=1e-4), op.Role.FOLLOWER, 2)
+    hurried.current = first.plan
+    res = hurried.solve(1.0, TF - 1.0, q[1], priors[1], nbrs)
+    assert res.status is op.SolveStatus.TIMEOUT
+    assert res.kept_previous and res.plan is first.plan and hurried.current is first.plan
+
+
+def test_infeasible_problem_keeps_previous_plan():
+    q, plans = scenario(3)
+    nbrs, priors = follower_problem(q, plans)
+    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
+    first = planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
+    # a neighbour sitting on top of the robot: no input can clear yl within h/2
+    bad = [op.NeighbourInfo(2, q[1], None, nbrs[0].inv_noise)]
+    res = planner.solve(1.0, TF - 1.0, q[1], priors[1], bad)
+    assert not res.status.accepted
+    assert res.kept_previous and res.plan is first.plan
+
+
+def test_bad_parameters_raise_value_error():
+    q, plans = scenario(0)
+    nbrs, priors = follower_problem(q, plans)
+    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
+    with pytest.raises(ValueError, match="own_pose0"):
+        planner.solve(0.0, TF, np.array([np.nan, 0, 0, 0]), priors[1], nbrs)
+    with pytest.raises(ValueError, match="horizon_s"):
+        planner.solve(0.0, -1.0, q[1], priors[1], nbrs)
+    with pytest.raises(ValueError, match="neighbours"):
+        planner.solve(0.0, TF, q[1], priors[1], nbrs * 2)
+    with pytest.raises(ValueError, match="collision_m"):
+        op.PlannerConfig(collision_m=6.0)
