@@ -697,10 +697,10 @@ def ci_weight(P, H, R, n_golden: int = 20) -> float:
     G = np.linalg.solve(np.linalg.cholesky(R), H @ L)
     lam, V = np.linalg.eigh(G.T @ G)
     c = np.einsum("ij,ij->j", L @ V, L @ V)
-    lam = np.maximum(lam, 0.0)
+    terms = list(zip(c.tolist(), np.maximum(lam, 0.0).tolist()))
 
     def cost(w):
-        return float(np.sum(c / (w + (1.0 - w) * lam)))
+        return sum(ck / (w + (1.0 - w) * lk) for ck, lk in terms)
 
     lo, hi = 1e-3, 1.0 - 1e-3
     g = 0.5 * (math.sqrt(5.0) - 1.0)
@@ -996,6 +996,7 @@ class DecentralizedEKF(_FilterBase):
         statuses: list[UpdateStatus] = []
         idx: list[int] = []
         z, nbr_pos, nbr_P, nbr_id = [], [], [], []
+        screened: dict[tuple[int, int], UpdateStatus | None] = {}
         for k, meas in enumerate(measurements):
             st = _screen_range(float(meas.range_m), cfg.d_up_m)
             if st is None:
@@ -1004,7 +1005,10 @@ class DecentralizedEKF(_FilterBase):
             if st is None and (j == self.robot or j < 0):
                 st = UpdateStatus.REJECTED_NEIGHBOR
             if st is None and j > 0:
-                st = self._screen_neighbor(meas, max_age)
+                key = (id(meas.x_neighbor), id(meas.p_neighbor))
+                if key not in screened or meas.t_neighbor_s is not None:
+                    screened[key] = self._screen_neighbor(meas, max_age)
+                st = screened[key]
             statuses.append(st if st is not None else UpdateStatus.ACCEPTED)
             if st is not None:
                 continue
@@ -1071,7 +1075,7 @@ class DecentralizedEKF(_FilterBase):
             return UpdateStatus.REJECTED_NEIGHBOR
         if not (np.all(np.isfinite(xj)) and np.all(np.isfinite(Pj))):
             return UpdateStatus.REJECTED_NEIGHBOR
-        if np.any(np.linalg.eigvalsh(0.5 * (Pj + Pj.T)) < 0.0):
+        if np.any(np.diag(Pj) < 0.0):   # the considered term must not reduce the variance
             return UpdateStatus.REJECTED_NEIGHBOR
         if meas.t_neighbor_s is not None:
             if not math.isfinite(meas.t_neighbor_s):
