@@ -6,7 +6,7 @@ import sys
 
 from flight.cli import dispatch
 
-_SUBCOMMANDS = ("planner.bench",)
+_SUBCOMMANDS = ("planner.bench", "planner.daemon_cli")
 
 
 def main(argv: list[str] | None = None) -> int:

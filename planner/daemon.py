@@ -1,0 +1,738 @@
+"""The per-vehicle planner daemon: EKF at Ts, CG replanning every T_r, setpoints, status.
+
+The daemon talks to the world through the ports of :mod:`planner.ports` only (a vehicle
+link, a peer bus, a range source, a clock): no pymavlink, no zenoh here.  One control loop
+(:meth:`Daemon.run`, one :meth:`Daemon.tick` every Ts on the injected clock) does, in order:
+
+1. read the vehicle telemetry (own body velocity, yaw rate, link state);
+2. EKF (followers): predict to ``now - lag`` with the own twist and the leader's twist
+   (Remark 1), update with the buffered ranges of that step that involve this vehicle
+   (own ``d_ij`` and received ``d_ji``, neighbours' broadcast estimates), publish State;
+   the leader publishes its twist instead (it has no EKF: it is the frame's origin);
+3. take a finished solve from the worker thread (accept it unless it failed or came back
+   later than ``planner.solve_deadline_s`` after its start), publish the new Plan;
+4. every T_r, hand a new problem to the worker (the optimizer runs there, 20-500 ms, so
+   the loop and the setpoint stream never wait for it);
+5. decide the command (the failure-path table of ``docs/daemon.md``) and update the
+   setpoint stream;
+6. every ``daemon.status_period_s``, publish Status (mode, health, neighbours, counters).
+
+Every rejected input is counted: the bus's ``<kind>.rejected.<reason>`` counters, and the
+daemon's own (``range.unknown_vehicle``, ``ekf.<status>``, ``plan.neighbour_stale``, ...),
+all visible in :meth:`Daemon.counters` and the Status message.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from planner.config import SwarmConfig
+from planner.estimation import DecentralizedEKF, RangeMeasurement, UpdateStatus
+from planner.gramian import inverse_noise_pairs, prior_info_z
+from planner.optimize import LocalPlanner, NeighbourInfo, PlanResult, Role
+from planner.peers.wire import Health, Kind, LeaderTwist, Mode, Plan, State, Status, WireError
+from planner.ports import Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort, VehicleTelemetry
+from planner.spline import InputSpline
+
+__all__ = ["Daemon", "DaemonSnapshot", "SolveJob", "SolverWorker", "select_parent"]
+
+log = logging.getLogger(__name__)
+
+_MAX_STATUS_COUNTERS = 48
+_MAX_CATCHUP_STEPS = 20
+
+
+@dataclass(frozen=True)
+class SolveJob:
+    """One planning problem handed to the worker (everything already validated)."""
+
+    t0_s: float
+    horizon_s: float
+    own_pose0: np.ndarray
+    own_prior_info_z: np.ndarray | None
+    neighbours: tuple[NeighbourInfo, ...]
+    x_hat: np.ndarray
+    P: np.ndarray
+
+
+class SolverWorker:
+    """Runs :meth:`LocalPlanner.solve` on its own thread, one job at a time.
+
+    ``submit`` returns False while a job is running (the loop never queues behind a slow
+    solve); ``take`` returns ``(job, result_or_exception, finished_at_s)`` once.
+    """
+
+    def __init__(self, planner: LocalPlanner, clock: Clock) -> None:
+        self.planner = planner
+        self.clock = clock
+        self._cond = threading.Condition()
+        self._job: SolveJob | None = None
+        self._result: tuple | None = None
+        self._busy = False
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="cg-solver", daemon=True)
+        self.ready = threading.Event()
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        self._thread.join(timeout=5.0)
+
+    @property
+    def busy(self) -> bool:
+        with self._cond:
+            return self._busy
+
+    def submit(self, job: SolveJob) -> bool:
+        with self._cond:
+            if self._busy or self._stop:
+                return False
+            self._job, self._busy = job, True
+            self._cond.notify_all()
+            return True
+
+    def take(self) -> tuple | None:
+        with self._cond:
+            r, self._result = self._result, None
+            return r
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Block until no job is running (tests, shutdown)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+    def _run(self) -> None:
+        try:
+            self.planner.built  # build the CasADi problem once, before the first deadline
+        except Exception:  # pragma: no cover - a build failure shows on every solve
+            log.exception("building the planning problem failed")
+        self.ready.set()
+        while True:
+            with self._cond:
+                while self._job is None and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+                job = self._job
+                self._job = None
+            try:
+                res: PlanResult | Exception = self.planner.solve(
+                    job.t0_s, job.horizon_s, job.own_pose0, job.own_prior_info_z,
+                    list(job.neighbours))
+            except Exception as exc:  # a solver bug must not kill the daemon
+                log.exception("solve raised")
+                res = exc
+            with self._cond:
+                self._result = (job, res, self.clock.now_s())
+                self._busy = False
+                self._cond.notify_all()
+
+
+def select_parent(own_id: int, leader_id: int, positions: dict[int, np.ndarray],
+                  d_up_m: float) -> int | None:
+    """The connectivity-tree parent rule (docs/daemon.md).
+
+    ``positions``: leader-frame positions of the vehicles this vehicle knows (fresh), own
+    included; the leader is at the origin.  The parent of a follower is the leader if it is
+    within ``d_up_m``, else the known vehicle within ``d_up_m`` of this one that is itself
+    within ``d_up_m`` of the leader and nearest to it; None if there is no such vehicle.
+    """
+    if own_id == leader_id:
+        return None
+    p = positions[own_id]
+    if np.linalg.norm(p) <= d_up_m:
+        return leader_id
+    best, best_d = None, math.inf
+    for j, pj in positions.items():
+        if j in (own_id, leader_id):
+            continue
+        dl = float(np.linalg.norm(pj))
+        if dl <= d_up_m and np.linalg.norm(pj - p) <= d_up_m and dl < best_d:
+            best, best_d = j, dl
+    return best
+
+
+@dataclass(frozen=True)
+class DaemonSnapshot:
+    """What the daemon reports (also the content of its Status message)."""
+
+    t_s: float
+    mode: Mode
+    health: Health
+    neighbour_ids: tuple[int, ...]
+    last_solve_duration_s: float
+    x_hat: np.ndarray
+    P: np.ndarray
+    plan_seq: int
+    stream: str
+    counters: dict[str, int] = field(default_factory=dict)
+
+
+class Daemon:
+    """One vehicle's planner daemon.
+
+    Parameters
+    ----------
+    vehicle_id : this vehicle's wire id (1-based; ``config.swarm.leader_id`` is the leader).
+    config : the swarm config.
+    link, bus, ranges, clock : the ports (:mod:`planner.ports`).
+    planner : optional pre-built :class:`LocalPlanner` (default: built from the config).
+
+    Use :meth:`run` (blocks until ``stop`` is set, then shuts down cleanly), or
+    :meth:`start` / :meth:`tick` / :meth:`shutdown` to drive it step by step.
+    """
+
+    def __init__(self, vehicle_id: int, config: SwarmConfig, *, link: VehicleLinkPort,
+                 bus: PeerBusPort, ranges: RangeSourcePort, clock: Clock,
+                 planner: LocalPlanner | None = None) -> None:
+        sw = config.swarm
+        if vehicle_id not in sw.vehicle_ids:
+            raise ValueError(f"vehicle id {vehicle_id} is not in swarm.vehicle_ids "
+                             f"{list(sw.vehicle_ids)}")
+        self.vehicle_id = vehicle_id
+        self.config = config
+        self.link, self.bus, self.ranges, self.clock = link, bus, ranges, clock
+        self.is_leader = vehicle_id == sw.leader_id
+        self.index = sw.index_of(vehicle_id)
+        self._est_cfg = config.estimation_config()
+        self._x0 = config.initial_estimate(vehicle_id)   # raises if a follower lacks x0
+        pc = config.planner
+        n_slots = len(sw.vehicle_ids) - 1
+        self.planner = planner if planner is not None else LocalPlanner(
+            pc.planner_config(), Role.LEADER if self.is_leader else Role.FOLLOWER, n_slots,
+            pc.objective_enum)
+        self.worker = SolverWorker(self.planner, clock)
+        self._inv_noise = float(inverse_noise_pairs(config.range_intensity_m2_s, 2)[0, 1])
+        self.ekf: DecentralizedEKF | None = None
+        self._counters: collections.Counter[str] = collections.Counter()
+        self._range_buf: list = []
+        self._last_range_ok_s = -math.inf
+        self.plan: InputSpline | None = None
+        self._plan_seq = 0
+        self._plan_is_final = False       # fixed-tf: no more replanning
+        self._last_solve_s = 0.0
+        self._solver_ok = False
+        self._next_replan_s = -math.inf
+        self._expired_since: float | None = None
+        self._stream_started = False
+        self._stream_stopped_by_us = False
+        self._engaging = False
+        self._engaged = False
+        self._mode = Mode.INIT
+        self._health = Health.NONE
+        self._neighbours: tuple[int, ...] = ()
+        self._next_status_s = -math.inf
+        self._last_now: float | None = None
+        self._mission_start_s: float | None = None
+        self._last_cmd = np.zeros(4)
+        self._plan_seen: dict[int, tuple[int, float]] = {}   # neighbour -> (seq, first seen)
+        self.plan_publications: list[tuple[int, float]] = []  # (seq, t) of own plans
+        self.plan_uses: list[tuple[int, int, float, float]] = []  # (nbr, seq, seen, used)
+        self._lock = threading.Lock()
+        self._started = False
+        on_message = getattr(bus, "on_message", None)
+        if callable(on_message):
+            on_message(self._on_plan_received, kinds=[Kind.PLAN])
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, wait_ready_s: float = 0.0) -> None:
+        """Start the solver worker (it builds the problem first)."""
+        if not self._started:
+            self.worker.start()
+            self._started = True
+        if wait_ready_s > 0:
+            self.worker.ready.wait(wait_ready_s)
+
+    def run(self, stop: threading.Event) -> None:
+        """Tick every Ts until ``stop`` is set, then :meth:`shutdown`."""
+        self.start()
+        ts = self.config.estimation.ts_s
+        next_t = self.clock.now_s()
+        try:
+            while not stop.is_set():
+                t_begin = time.perf_counter()
+                try:
+                    self.tick()
+                except Exception:  # the loop must survive a bug in one step; counted
+                    log.exception("daemon tick failed")
+                    self.count("tick.errors")
+                self._counters["tick.count"] += 1
+                spent = time.perf_counter() - t_begin
+                if spent > ts:
+                    self._counters["tick.overruns"] += 1
+                next_t += ts
+                now = self.clock.now_s()
+                if next_t < now - ts:       # fell behind by more than a period: resync
+                    next_t = now
+                if self.clock.sleep_until(next_t, stop):
+                    break
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        """Zero velocity, stream stopped, STOPPED status published, worker stopped."""
+        now = self.clock.now_s()
+        try:
+            self.link.update_setpoint((0.0, 0.0, 0.0), 0.0, now)
+            time.sleep(0.15)   # a few zero setpoints reach the vehicle before the stream stops
+        except Exception:
+            log.exception("zero setpoint at shutdown failed")
+        try:
+            self.link.stop_stream()
+        except Exception:
+            log.exception("stopping the stream failed")
+        self._mode = Mode.STOPPED
+        try:
+            self.bus.publish_status(self._status_message(self.clock.now_s()))
+        except Exception:
+            log.exception("publishing the final status failed")
+        if self._started:
+            self.worker.stop()
+        log.info("daemon %d stopped", self.vehicle_id)
+
+    # ------------------------------------------------------------------ counters
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counters[name] += n
+
+    def counters(self) -> dict[str, int]:
+        """The daemon's counters merged with the bus's."""
+        with self._lock:
+            own = dict(self._counters)
+        try:
+            bus = self.bus.counters()
+        except Exception:
+            bus = {}
+        return {**bus, **own}
+
+    def _on_plan_received(self, msg) -> None:
+        if isinstance(msg, Plan):
+            self._plan_seen[msg.vehicle_id] = (msg.seq, self.clock.now_s())
+
+    # ------------------------------------------------------------------ one step
+    def tick(self) -> DaemonSnapshot:
+        """One iteration of the loop at ``clock.now_s()`` (see the module docstring)."""
+        now = self.clock.now_s()
+        clock_ok = self._last_now is None or now > self._last_now
+        self._last_now = now
+        tel = self.link.telemetry()
+        u_own = self._own_twist(tel)
+        if not tel.link_alive:
+            self._counters["link.not_alive_ticks"] += 1
+        elif not self._stream_started:
+            self.link.start_stream()
+            self._stream_started = True
+            log.info("vehicle link alive: setpoint stream started")
+        if tel.link_alive and self.config.safety.auto_engage and not (self._engaged or self._engaging):
+            self._engage()
+        # estimation (followers) / leader twist
+        if self.is_leader:
+            self._publish(self.bus.publish_twist, LeaderTwist(
+                self.vehicle_id, now, tuple(float(v) for v in u_own[:3]), float(u_own[3])))
+            self._drain_ranges_leader(now)
+        else:
+            self._estimate(now, u_own)
+        nbr_states = self._fresh_states(now)
+        neighbours = self._neighbour_set(now, nbr_states)
+        self._neighbours = tuple(sorted(neighbours))
+        self._collect_solve(now)
+        if tel.link_alive and neighbours and now >= self._next_replan_s and not self._plan_is_final:
+            self._submit_solve(now, nbr_states, neighbours)
+        self._command(now, tel, bool(neighbours))
+        self._health = self._compute_health(now, tel, bool(neighbours), clock_ok)
+        if now >= self._next_status_s:
+            self._next_status_s = now + self.config.daemon.status_period_s
+            self._publish(self.bus.publish_status, self._status_message(now))
+        return self.snapshot()
+
+    # -- inputs
+    def _own_twist(self, tel: VehicleTelemetry) -> np.ndarray:
+        if (tel.vel_body_flu_m_s is not None and tel.yaw_rate_flu_rad_s is not None
+                and tel.velocity_age_s <= self.config.safety.telemetry_max_age_s):
+            u = np.array([*tel.vel_body_flu_m_s, tel.yaw_rate_flu_rad_s], dtype=float)
+            if np.all(np.isfinite(u)):
+                return u
+            self._counters["telemetry.rejected.non_finite"] += 1
+        self._counters["telemetry.velocity_stale"] += 1
+        return self._last_cmd.copy()   # best knowledge: what we command
+
+    def _leader_twist(self, now: float) -> np.ndarray:
+        tw = self.bus.latest_twist()
+        age = self.config.estimation.twist_max_age_s
+        if tw is not None and now - age <= tw.t_s <= now + age:
+            return np.array([*tw.v_body_flu_m_s, tw.yaw_rate_rad_s], dtype=float)
+        self._counters["twist.stale"] += 1
+        return np.zeros(4)
+
+    # -- estimation
+    def _drain_ranges_leader(self, now: float) -> None:
+        for r in self.ranges.drain_ranges():
+            if self.vehicle_id in (r.measurer_id, r.peer_id):
+                self._last_range_ok_s = now
+
+    def _estimate(self, now: float, u_own: np.ndarray) -> None:
+        ts = self.config.estimation.ts_s
+        target = now - self.config.estimation.lag
+        if self.ekf is None:
+            self.ekf = DecentralizedEKF(self.index, self._x0, None, self._est_cfg, t0_s=target)
+        ekf = self.ekf
+        # buffer the ranges that involve us
+        for r in self.ranges.drain_ranges():
+            if self.vehicle_id not in (r.measurer_id, r.peer_id):
+                continue
+            other = r.peer_id if r.measurer_id == self.vehicle_id else r.measurer_id
+            if other not in self.config.swarm.vehicle_ids:
+                self._counters["range.rejected.unknown_vehicle"] += 1
+                continue
+            self._range_buf.append(r)
+        steps = int(math.floor((target - ekf.t_s) / ts + 1e-9))
+        if steps <= 0:
+            return
+        u_lead = self._leader_twist(now)
+        if steps > _MAX_CATCHUP_STEPS:   # the loop was stalled: one long prediction
+            self._counters["ekf.catchup_jumps"] += 1
+            ekf.predict(u_own, u_lead, dt_s=(steps - 1) * ts)
+            steps = 1
+        for _ in range(steps):
+            if not ekf.predict(u_own, u_lead):
+                self._counters["ekf.predict_failed"] += 1
+                return
+            self._update_ranges(ekf, now)
+        self._publish(self.bus.publish_state,
+                      State(self.vehicle_id, ekf.t_s, ekf.x_hat_i, _sym(ekf.P_i)))
+
+    def _update_ranges(self, ekf: DecentralizedEKF, now: float) -> None:
+        tol = self._est_cfg.tolerance_s
+        use, keep = [], []
+        for r in self._range_buf:
+            if r.t_s < ekf.t_s - tol:
+                self._counters["range.rejected.too_old"] += 1
+            elif r.t_s <= ekf.t_s + tol:
+                use.append(r)
+            else:
+                keep.append(r)
+        self._range_buf = keep[-1000:]
+        if not use:
+            return
+        meas = []
+        states = self.bus.latest_fresh(Kind.STATE, ekf.t_s,
+                                       self.config.estimation.neighbour_state_max_age_s)
+        for r in use:
+            other = r.peer_id if r.measurer_id == self.vehicle_id else r.measurer_id
+            j = self.config.swarm.index_of(other)
+            if j == 0:
+                meas.append(RangeMeasurement(r.distance_m, 0, t_s=r.t_s))
+                continue
+            st = states.get(other)
+            if st is None:
+                self._counters["range.rejected.no_neighbour_state"] += 1
+                continue
+            meas.append(RangeMeasurement(r.distance_m, j, st.x_hat, st.P, r.t_s, st.t_s))
+        if not meas:
+            return
+        result = ekf.update(meas)
+        for s in result.statuses:
+            self._counters[f"ekf.{s.value}"] += 1
+        if result.n_accepted:
+            self._last_range_ok_s = now
+
+    # -- neighbours
+    def _fresh_states(self, now: float) -> dict[int, State]:
+        age = max(self.config.estimation.neighbour_state_max_age_s,
+                  self.config.estimation.lag + 2 * self.config.estimation.ts_s)
+        return {j: s for j, s in self.bus.latest_fresh(Kind.STATE, now, age).items()
+                if j in self.config.swarm.vehicle_ids and j != self.config.swarm.leader_id}
+
+    def _own_position(self) -> np.ndarray:
+        if self.is_leader or self.ekf is None:
+            return np.zeros(3) if self.is_leader else self._x0[:3]
+        return self.ekf.x_hat_i[:3]
+
+    def _neighbour_set(self, now: float, states: dict[int, State]) -> set[int]:
+        """Fresh neighbours within communication range (Du) of this vehicle's estimate."""
+        d_up = self.config.planner.d_up_m
+        me = self._own_position()
+        out = set()
+        if not self.is_leader:
+            tw = self.bus.latest_twist()
+            age = self.config.estimation.twist_max_age_s
+            if tw is not None and now - age <= tw.t_s <= now + age and np.linalg.norm(me) <= d_up:
+                out.add(self.config.swarm.leader_id)
+        for j, st in states.items():
+            if j != self.vehicle_id and np.linalg.norm(st.x_hat[:3] - me) <= d_up:
+                out.add(j)
+        return out
+
+    # -- planning
+    def _horizon(self, now: float) -> float | None:
+        pc = self.config.planner
+        if pc.horizon_mode == "receding":
+            return pc.horizon_s
+        if self._mission_start_s is None:
+            self._mission_start_s = now
+        remaining = self._mission_start_s + pc.horizon_s - now
+        if remaining < pc.min_horizon_s:
+            self._plan_is_final = True
+            return None
+        return remaining
+
+    def _submit_solve(self, now: float, states: dict[int, State], neighbours: set[int]) -> None:
+        if self.worker.busy:
+            self._counters["solve.skipped_busy"] += 1
+            return
+        horizon = self._horizon(now)
+        if horizon is None:
+            return
+        sw, sf, pc = self.config.swarm, self.config.safety, self.config.planner
+        plans = self.bus.latest_fresh(Kind.PLAN, now, sf.neighbour_plan_max_age_s,
+                                      max_lead_s=pc.replan_period_s)
+        positions = {self.vehicle_id: self._own_position()}
+        positions.update({j: st.x_hat[:3] for j, st in states.items()})
+        parent = select_parent(self.vehicle_id, sw.leader_id, positions, pc.d_up_m)
+        infos = []
+        for j in sorted(neighbours):
+            plan_msg = plans.get(j)
+            if plan_msg is None and j in self._plan_seen:
+                self._counters["plan.neighbour_stale"] += 1
+            spline = None
+            if plan_msg is not None:
+                try:
+                    spline = InputSpline(plan_msg.t_start_s, plan_msg.duration_s,
+                                         np.asarray(plan_msg.control_points), plan_msg.degree)
+                except ValueError:
+                    self._counters["plan.rejected.spline"] += 1
+                    spline = None
+                else:
+                    seen = self._plan_seen.get(j)
+                    if seen is not None and seen[0] == plan_msg.seq:
+                        self.plan_uses.append((j, plan_msg.seq, seen[1], now))
+                        del self.plan_uses[:-1000]
+            if j == sw.leader_id:
+                pose0, prior = np.zeros(4), None
+            else:
+                st = states[j]
+                pose0 = np.asarray(st.x_hat, dtype=float)
+                try:
+                    prior = prior_info_z(np.asarray(st.P, dtype=float), float(st.x_hat[3]))
+                except (np.linalg.LinAlgError, ValueError):
+                    self._counters["state.rejected.singular_p"] += 1
+                    continue
+                if not np.all(np.isfinite(prior)):
+                    self._counters["state.rejected.singular_p"] += 1
+                    continue
+            tree = parent == j or (j != sw.leader_id and select_parent(
+                j, sw.leader_id, {**positions, j: pose0[:3]}, pc.d_up_m) == self.vehicle_id)
+            if self.is_leader:
+                tree = True   # every follower in range is a child of the leader
+            infos.append(NeighbourInfo(self.config.swarm.index_of(j), pose0, spline,
+                                       self._inv_noise, bool(tree), prior))
+        if self.is_leader:
+            pose0, own_prior, x_hat, P = np.zeros(4), None, np.zeros(4), np.zeros((4, 4))
+        else:
+            x_hat, P = self.ekf.x_hat_i, _sym(self.ekf.P_i)
+            pose0, own_prior = x_hat, self.ekf.info_z()
+        job = SolveJob(now, horizon, pose0, own_prior, tuple(infos), x_hat, P)
+        if self.worker.submit(job):
+            self._counters["solve.submitted"] += 1
+            self._next_replan_s = now + pc.replan_period_s
+
+    def _collect_solve(self, now: float) -> None:
+        got = self.worker.take()
+        if got is None:
+            return
+        job, res, finished_s = got
+        if isinstance(res, Exception):
+            self._counters["solve.errors"] += 1
+            self._solver_ok = False
+            return
+        self._last_solve_s = float(res.solve_time_s)
+        late = finished_s - job.t0_s > self.config.planner.deadline_s
+        if not res.status.accepted or res.kept_previous:
+            self._counters[f"solve.{res.status.value}"] += 1
+            self._solver_ok = False
+            return
+        if late:
+            self._counters["solve.late"] += 1
+            self._solver_ok = False
+            return
+        self._counters["solve.accepted"] += 1
+        self._solver_ok = True
+        self.plan = res.plan
+        self._plan_seq += 1
+        if self.config.planner.horizon_mode == "fixed_tf" and \
+                job.horizon_s - self.config.planner.replan_period_s < self.config.planner.min_horizon_s:
+            self._plan_is_final = True
+        try:
+            msg = Plan(self.vehicle_id, self._plan_seq, res.plan.t_start_s, res.plan.duration_s,
+                       np.asarray(res.plan.control_points), job.x_hat, job.P, res.plan.degree)
+        except WireError as exc:
+            self._counters[f"plan.not_published.{exc.reason.value}"] += 1
+            return
+        self._publish(self.bus.publish_plan, msg)
+        self.plan_publications.append((self._plan_seq, self.clock.now_s()))
+        del self.plan_publications[:-1000]
+
+    def plan_valid(self, now: float) -> bool:
+        """Own plan in force at ``now``: inside its domain and, unless it is the final plan
+        of a fixed-tf run, younger than ``safety.plan_max_age_s``."""
+        p = self.plan
+        if p is None or not p.covers(now) or now < p.t_start_s:
+            return False
+        return self._plan_is_final or now - p.t_start_s <= self.config.safety.plan_max_age_s
+
+    # -- command
+    def _command(self, now: float, tel: VehicleTelemetry, have_neighbours: bool) -> None:
+        sf = self.config.safety
+        if not tel.link_alive:
+            self._mode = Mode.INIT   # waiting for the vehicle: no command is sent
+            return
+        if self._stream_stopped_by_us:
+            self._mode = Mode.HOLDING   # latched: the autopilot's failsafe has the vehicle
+            return
+        zero = np.zeros(4)
+        if self.plan_valid(now):
+            self._expired_since = None
+            if have_neighbours:
+                u = self.plan.evaluate(now)[0]
+                lo, hi = self.config.planner.u_low, self.config.planner.u_up
+                u = np.clip(u, lo, hi)
+                degraded = not self._solver_ok or (not self.is_leader and not self._ranges_ok(now))
+                self._mode = Mode.DEGRADED if degraded else Mode.RUNNING
+                self._send(u, now)
+            else:
+                self._counters["command.no_neighbours_ticks"] += 1
+                self._mode = Mode.WAITING
+                self._send(zero, now)
+            return
+        if self.plan is None:
+            self._mode = Mode.WAITING   # no plan yet: hover
+            self._send(zero, now)
+            return
+        if self._expired_since is None:
+            self._expired_since = now
+            self._counters["plan.expired"] += 1
+            log.warning("own plan past its validity: braking")
+        dt = now - self._expired_since
+        if dt < sf.brake_s:
+            self._mode = Mode.BRAKING
+            self._send(zero, now)
+        elif dt < sf.brake_s + sf.hold_s or sf.after_hold == "hold":
+            self._mode = Mode.HOLDING
+            self._send(zero, now)
+        else:
+            self._mode = Mode.HOLDING
+            self.link.stop_stream()
+            self._stream_stopped_by_us = True
+            self._counters["stream.stopped_after_hold"] += 1
+            log.error("plan expired for %.1f s: setpoint stream stopped; autopilot failsafe "
+                      "takes over", dt)
+
+    def _send(self, u: np.ndarray, now: float) -> None:
+        self._last_cmd = np.asarray(u, dtype=float)
+        try:
+            self.link.update_setpoint(tuple(float(v) for v in u[:3]), float(u[3]), now)
+        except ValueError:
+            self._counters["command.rejected"] += 1
+
+    def _engage(self) -> None:
+        self._engaging = True
+
+        def run():
+            try:
+                self.link.engage()
+                self._engaged = True
+            except Exception as exc:
+                log.error("engage failed: %s", exc)
+                self.count("engage.failed")
+            finally:
+                self._engaging = False
+        threading.Thread(target=run, name="cg-engage", daemon=True).start()
+
+    # -- status
+    def _ranges_ok(self, now: float) -> bool:
+        return now - self._last_range_ok_s <= self.config.estimation.range_timeout_s
+
+    def _compute_health(self, now: float, tel: VehicleTelemetry, have_nbrs: bool,
+                        clock_ok: bool) -> Health:
+        h = Health.NONE
+        if tel.link_alive:
+            h |= Health.VEHICLE_LINK
+        if self._ranges_ok(now):
+            h |= Health.RANGES
+        if have_nbrs:
+            h |= Health.NEIGHBOURS
+        if self._solver_ok:
+            h |= Health.SOLVER
+        if self.plan_valid(now):
+            h |= Health.PLAN_VALID
+        if clock_ok:
+            h |= Health.CLOCK
+        if self.is_leader or (self.ekf is not None and np.all(np.isfinite(self.ekf.P))
+                              and float(np.max(np.diag(self.ekf.P))) < 1e3):
+            h |= Health.ESTIMATE
+        return h
+
+    def _status_counters(self) -> dict[str, int]:
+        all_c = {k: int(v) for k, v in self.counters().items() if v > 0}
+        rejected = sorted(k for k in all_c if ".rejected." in k or k.startswith("ekf.")
+                          or k.startswith("solve.") or k.startswith("plan.") or
+                          k.startswith("range.") or k.startswith("stream.") or
+                          k.startswith("command.") or k.startswith("telemetry."))
+        rest = sorted(k for k in all_c if k not in rejected)
+        names = (rejected + rest)[:_MAX_STATUS_COUNTERS]
+        return {k: min(all_c[k], 2**64 - 1) for k in names if len(k) <= 48}
+
+    def _status_message(self, now: float) -> Status:
+        nbrs = tuple(j for j in self._neighbours if j != self.vehicle_id)
+        return Status(self.vehicle_id, max(now, 0.0), self._mode, self._health,
+                      min(self._last_solve_s, 3600.0), nbrs, self._status_counters())
+
+    def snapshot(self) -> DaemonSnapshot:
+        if self.is_leader or self.ekf is None:
+            x, P = (np.zeros(4), np.zeros((4, 4))) if self.is_leader else \
+                (self._x0.copy(), self._est_cfg.p0())
+        else:
+            x, P = self.ekf.x_hat_i, self.ekf.P_i
+        try:
+            stream = self.link.telemetry().stream
+        except Exception:
+            stream = "unknown"
+        return DaemonSnapshot(self.clock.now_s(), self._mode, self._health, self._neighbours,
+                              self._last_solve_s, x, P, self._plan_seq, stream, self.counters())
+
+    @property
+    def mode(self) -> Mode:
+        return self._mode
+
+    def _publish(self, fn: Callable, msg) -> None:
+        try:
+            fn(msg)
+        except (ValueError, WireError) as exc:
+            self._counters[f"{msg.kind.value}.not_published"] += 1
+            log.debug("not published: %s", exc)
+        except Exception:
+            self._counters[f"{msg.kind.value}.publish_errors"] += 1
+            log.exception("publishing %s failed", msg.kind.value)
+
+
+def _sym(P: np.ndarray) -> np.ndarray:
+    P = np.asarray(P, dtype=float)
+    return 0.5 * (P + P.T)

@@ -1,0 +1,254 @@
+"""`cg-planner run` and `cg-planner status`: the daemon wired to real adapters.
+
+This is the edge of the planner: it may import ``flight`` (pymavlink) and ``planner.peers``
+(zenoh); :mod:`planner.daemon` sees them only through :mod:`planner.ports`.
+
+::
+
+    cg-planner run --id 2 --swarm alpha [--config swarm.toml] [--mavlink CONN] [--zenoh FILE]
+    cg-planner status --swarm alpha [--once] [--json] [--zenoh FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flight.link import FlightError, LinkConfig, SetpointStreamer, StreamerConfig, VehicleLink
+from planner.config import SwarmConfig, load_swarm_config
+from planner.daemon import Daemon
+from planner.peers import Kind, PeerBus, zenoh_config
+from planner.peers.wire import Health, Mode
+from planner.ports import BusClock, VehicleTelemetry, WallClock
+
+__all__ = ["FlightLinkAdapter", "register", "cmd_run", "cmd_status", "status_table"]
+
+log = logging.getLogger(__name__)
+
+
+class FlightLinkAdapter:
+    """:class:`planner.ports.VehicleLinkPort` over ``flight.link`` (VehicleLink + streamer)."""
+
+    def __init__(self, link: VehicleLink, streamer: SetpointStreamer) -> None:
+        self.link = link
+        self.streamer = streamer
+        self._requested = False
+
+    def telemetry(self) -> VehicleTelemetry:
+        snap = self.link.telemetry()
+        if snap.link_alive and not self._requested:
+            self._requested = True
+            threading.Thread(target=self._request, name="cg-telemetry-request", daemon=True).start()
+        vel, yaw = snap.vel_body_flu_m_s, snap.yaw_rate_flu_rad_s
+        return VehicleTelemetry(
+            link_alive=snap.link_alive, vel_body_flu_m_s=vel.value,
+            yaw_rate_flu_rad_s=yaw.value, velocity_age_s=max(vel.age_s, yaw.age_s),
+            armed=snap.armed.value, mode=snap.mode.value, stream=self.streamer.status.value)
+
+    def _request(self) -> None:
+        try:
+            self.link.request_telemetry()
+        except (FlightError, ValueError) as exc:
+            log.warning("telemetry request: %s", exc)
+
+    def start_stream(self) -> None:
+        self.streamer.start()
+
+    def stop_stream(self) -> None:
+        self.streamer.stop()
+
+    def update_setpoint(self, vel_body_flu_m_s, yaw_rate_flu_rad_s: float, stamp_s: float) -> None:
+        self.streamer.update(vel_body_flu_m_s, yaw_rate_flu_rad_s, stamp_s)
+
+    def engage(self) -> None:
+        self.link.engage_offboard(self.streamer)
+
+
+def _zenoh(args) -> object:
+    return zenoh_config(config_file=args.zenoh, listen=args.listen or None,
+                        connect=args.connect or None)
+
+
+def cmd_run(args) -> int:
+    cfg = load_swarm_config(args.config) if args.config else SwarmConfig()
+    vid = args.id
+    if vid not in cfg.swarm.vehicle_ids:
+        raise ValueError(f"--id {vid} is not in swarm.vehicle_ids {list(cfg.swarm.vehicle_ids)}")
+    conn = args.mavlink or cfg.vehicle(vid).mavlink
+    link_cfg = (LinkConfig(connection=conn, target_system=args.sysid or vid) if conn
+                else LinkConfig.px4_sitl(vid - 1, target_system=args.sysid or vid))
+    zcfg = _zenoh(args)
+    bus = PeerBus(args.swarm, vid, leader_id=cfg.swarm.leader_id)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        log.info("signal %d: shutting down", signum)
+        stop.set()
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    bus.open(zcfg)
+    try:
+        clock = BusClock(bus) if args.clock == "sim" else WallClock()
+        link = VehicleLink(link_cfg, clock=clock.now_s)
+        try:
+            link.connect()
+        except (FlightError, OSError) as exc:
+            print(f"cg-planner: error: vehicle link {link_cfg.connection}: {exc}", file=sys.stderr)
+            return 1
+        try:
+            streamer = SetpointStreamer(link, StreamerConfig(rate_hz=cfg.daemon.setpoint_rate_hz))
+            daemon = Daemon(vid, cfg, link=FlightLinkAdapter(link, streamer), bus=bus, ranges=bus,
+                            clock=clock)
+            log.info("daemon %d of swarm %s: mavlink %s", vid, args.swarm, link_cfg.connection)
+            cpu0 = time.process_time()
+            wall0 = time.monotonic()
+            daemon.run(stop)
+            if args.stats_out:
+                _write_stats(Path(args.stats_out), daemon, time.process_time() - cpu0,
+                             time.monotonic() - wall0)
+        except FlightError as exc:
+            print(f"cg-planner: error: {exc}", file=sys.stderr)
+            return 1
+        finally:
+            link.close()
+    finally:
+        bus.close()   # withdraws the liveliness token
+    return 0
+
+
+def _write_stats(path: Path, daemon: Daemon, cpu_s: float, wall_s: float) -> None:
+    data = {"vehicle_id": daemon.vehicle_id, "cpu_s": cpu_s, "wall_s": wall_s,
+            "counters": daemon.counters(),
+            "plan_publications": daemon.plan_publications, "plan_uses": daemon.plan_uses,
+            "x_hat": daemon.snapshot().x_hat.tolist(), "P": daemon.snapshot().P.tolist()}
+    path.write_text(json.dumps(data))
+
+
+# ----------------------------------------------------------------------------- status
+def _health_words(h: int) -> str:
+    missing = [f.name.lower() for f in Health if f and f is not Health.NONE and not h & f]
+    return "ok" if not missing else "no " + ",".join(missing)
+
+
+def status_rows(bus: PeerBus, arrivals: dict, window_s: float) -> list[dict]:
+    statuses, states = bus.latest_statuses(), bus.latest_states()
+    alive = bus.alive()
+    rows = []
+    for vid in sorted(set(statuses) | set(states) | set(alive)):
+        st, es = statuses.get(vid), states.get(vid)
+        rates = {k.value: round(arrivals.get((k, vid), 0) / window_s, 2)
+                 for k in (Kind.STATE, Kind.PLAN, Kind.STATUS)}
+        rejected = 0 if st is None else sum(v for k, v in st.counters.items() if ".rejected." in k)
+        rows.append({
+            "vehicle_id": vid, "alive": vid in alive,
+            "mode": None if st is None else st.mode.value,
+            "health": None if st is None else _health_words(int(st.health)),
+            "trace_P": None if es is None else float(np.trace(es.P)),
+            "neighbours": [] if st is None else list(st.neighbour_ids),
+            "last_solve_s": None if st is None else st.last_solve_duration_s,
+            "rates_hz": rates, "rejected": rejected,
+            "counters": {} if st is None else dict(st.counters),
+        })
+    return rows
+
+
+def status_table(rows: list[dict]) -> str:
+    head = f"{'id':>3} {'alive':5} {'mode':9} {'trace(P)':>9} {'solve s':>7} {'state/s':>7} " \
+           f"{'plan/s':>6} {'rej':>5}  neighbours  health"
+    lines = [head]
+    for r in rows:
+        tp = "-" if r["trace_P"] is None else f"{r['trace_P']:.4f}"
+        sv = "-" if r["last_solve_s"] is None else f"{r['last_solve_s']:.3f}"
+        lines.append(f"{r['vehicle_id']:>3} {str(r['alive']).lower():5} {r['mode'] or '-':9} "
+                     f"{tp:>9} {sv:>7} {r['rates_hz']['state']:>7} {r['rates_hz']['plan']:>6} "
+                     f"{r['rejected']:>5}  {','.join(map(str, r['neighbours'])) or '-':10}  "
+                     f"{r['health'] or '-'}")
+    return "\n".join(lines)
+
+
+def cmd_status(args) -> int:
+    bus = PeerBus(args.swarm, None)
+    arrivals: dict = {}
+    lock = threading.Lock()
+
+    def on_msg(msg):
+        with lock:
+            key = (msg.kind, msg.vehicle_id)
+            arrivals[key] = arrivals.get(key, 0) + 1
+    bus.on_message(on_msg, kinds=[Kind.STATE, Kind.PLAN, Kind.STATUS])
+    bus.open(_zenoh(args))
+    try:
+        while True:
+            with lock:
+                arrivals.clear()
+            t0 = time.monotonic()
+            time.sleep(args.interval)
+            with lock:
+                rows = status_rows(bus, dict(arrivals), time.monotonic() - t0)
+            if args.json:
+                print(json.dumps({"swarm": args.swarm, "vehicles": rows}), flush=True)
+            else:
+                print(f"swarm {args.swarm} at {time.strftime('%H:%M:%S')}\n{status_table(rows)}\n",
+                      flush=True)
+            if args.once:
+                return 0
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        bus.close()
+
+
+def _add_zenoh(p) -> None:
+    p.add_argument("--zenoh", metavar="CONFIG", help="Zenoh JSON5 config file (routers, TLS, "
+                   "auth, access control); default: peer on loopback, no multicast")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint")
+
+
+def _positive(v: str) -> float:
+    x = float(v)
+    if not (math.isfinite(x) and x > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {v}")
+    return x
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("run", help="run one vehicle's planner daemon")
+    p.add_argument("--id", type=int, required=True, help="vehicle id (1 = leader by default)")
+    p.add_argument("--swarm", required=True, help="swarm name (Zenoh key prefix cg/<swarm>)")
+    p.add_argument("--config", help="swarm TOML config (default: built-in paper values)")
+    p.add_argument("--mavlink", metavar="CONN", help="MAVLink connection (default: the config's "
+                   "vehicles.<id>.mavlink, else PX4 SITL udpin:127.0.0.1:14540+id-1)")
+    p.add_argument("--sysid", type=int, help="vehicle MAVLink system id (default: --id)")
+    p.add_argument("--clock", choices=("wall", "sim"), default="wall",
+                   help="wall: time.time(); sim: follow cg/<swarm>/clock (lockstep runs)")
+    p.add_argument("--stats-out", help="write counters, plan publication/use times and CPU "
+                   "time as JSON at exit (benchmarks)")
+    p.add_argument("--log-level", default="INFO")
+    _add_zenoh(p)
+    p.set_defaults(func=_with_logging(cmd_run))
+    s = subparsers.add_parser("status", help="live table of a swarm's vehicles")
+    s.add_argument("--swarm", required=True)
+    s.add_argument("--once", action="store_true", help="one snapshot, then exit")
+    s.add_argument("--json", action="store_true", help="JSON lines instead of a table")
+    s.add_argument("--interval", type=_positive, default=2.0, help="refresh period, s")
+    s.add_argument("--log-level", default="WARNING")
+    _add_zenoh(s)
+    s.set_defaults(func=_with_logging(cmd_status))
+
+
+def _with_logging(fn):
+    def wrapped(args):
+        logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                            format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        return fn(args)
+    return wrapped
