@@ -1,0 +1,243 @@
+"""Each failure path of the daemon, against real parts: a scripted MAVLink vehicle over UDP
+loopback, real Zenoh sessions on loopback, the real EKF and the real IPOPT solver.
+
+The table in docs/daemon.md lists what each test pins down.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from flight import protocol
+from planner.config import parse_swarm_config
+from planner.optimize import LocalPlanner, PlanResult, Role, SolveStatus
+from planner.peers import Health, Kind, LeaderTwist, Mode, Plan, State
+from tests.daemon.helpers import ScriptedRadio, TrackingVehicle, WAIT_S
+
+
+def wait(pred, timeout=WAIT_S, step=0.02):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+
+
+def config(**sections):
+    base = {"swarm": {"vehicle_ids": [1, 2]},
+            "planner": {"n_steps": 12, "horizon_s": 6.0, "replan_period_s": 1.0,
+                        "max_solve_s": 3.0, "solve_deadline_s": 4.0},
+            "safety": {"plan_max_age_s": 3.0, "brake_s": 0.4, "hold_s": 0.4},
+            "daemon": {"status_period_s": 0.2},
+            "vehicles": {"2": {"x0": [3.0, 0.0, 0.0, 0.0]}}}
+    for name, values in sections.items():
+        base[name] = {**base.get(name, {}), **values}
+    return parse_swarm_config(base)
+
+
+class FakeLeader:
+    """The leader's side of the wire, published by a real PeerBus of vehicle 1."""
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.t = None
+
+    def twist(self, v=(0.0, 0.0, 0.0), w=0.0):
+        self.bus.publish_twist(LeaderTwist(1, time.time(), v, w))
+
+
+def pump(fn, seconds, period=0.05):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        fn()
+        time.sleep(period)
+
+
+class InjectedFailures(LocalPlanner):
+    """The real planner, with a switch that makes every later solve fail the way IPOPT
+    reports a failure (status FAILED, previous plan kept): fault injection, not a mock."""
+
+    failing = False
+
+    def solve(self, *args, **kw):
+        if not self.failing:
+            return super().solve(*args, **kw)
+        time.sleep(0.05)
+        return PlanResult(SolveStatus.FAILED, self.current, float("nan"), float("nan"), 0, 0.05,
+                          True, "injected failure")
+
+
+def setpoint_frd(rx):
+    m = rx.msg
+    return np.array([m.vx, m.vy, m.vz, m.yaw_rate])
+
+
+# ---------------------------------------------------------------- no vehicle heartbeat
+def test_no_heartbeat_waits_reports_init_and_never_commands_or_arms(rig):
+    cfg = config()
+    veh = TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0))
+    veh.paused.set()                 # no heartbeat, no telemetry (commands still answered)
+    rig.vehicle(veh)
+    observer = rig.bus("nohb")
+    d = rig.daemon(2, cfg, veh, "nohb")
+    assert observer.wait_until(lambda: 2 in observer.latest_statuses(), WAIT_S)
+    time.sleep(1.0)
+    st = observer.latest_statuses()[2]
+    assert st.mode is Mode.INIT
+    assert not st.health & Health.VEHICLE_LINK
+    assert st.counters.get("link.not_alive_ticks", 0) > 0
+    assert veh.setpoints == []       # nothing is streamed to a vehicle that is not there
+    # the vehicle appears: the stream starts (zero velocity, hovering), still never armed
+    veh.paused.clear()
+    assert veh.wait_for(lambda v: len(v.setpoints) > 10, WAIT_S)
+    assert all(np.all(setpoint_frd(s) == 0) for s in veh.setpoints)
+    arms = [c for c in veh.commands if c.msg.command in (protocol.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                          protocol.MAV_CMD_DO_SET_MODE)]
+    assert arms == [] and not veh.armed
+    assert wait(lambda: observer.latest_statuses()[2].mode is not Mode.INIT)
+    assert observer.latest_statuses()[2].health & Health.VEHICLE_LINK
+
+
+# ---------------------------------------------------------------- no neighbours
+def test_no_neighbours_hovers_and_keeps_publishing_state(rig):
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    observer = rig.bus("alone")
+    rig.daemon(2, config(), veh, "alone")
+    assert observer.wait_until(lambda: 2 in observer.latest_states(), WAIT_S)
+    t1 = observer.latest_state(2).t_s
+    time.sleep(1.0)
+    st = observer.latest_statuses()[2]
+    assert st.mode is Mode.WAITING
+    assert not st.health & Health.NEIGHBOURS
+    assert st.neighbour_ids == ()
+    assert observer.latest_state(2).t_s > t1 + 0.5          # the EKF keeps publishing
+    assert len(veh.setpoints) > 10
+    assert all(np.all(setpoint_frd(s) == 0) for s in veh.setpoints)   # hover
+    assert st.counters.get("solve.submitted", 0) == 0
+
+
+# ---------------------------------------------------------------- no ranges
+def test_no_ranges_predicts_only_uncertainty_grows_and_status_says_so(rig):
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    leader = FakeLeader(rig.bus("noranges", 1))
+    observer = rig.bus("noranges")
+    cfg = config(planner={"max_solve_s": 0.001})    # no planning needed here
+    rig.daemon(2, cfg, veh, "noranges")
+    assert observer.wait_until(lambda: 2 in observer.latest_states(), WAIT_S)
+    tr0 = np.trace(observer.latest_state(2).P)
+    pump(lambda: leader.twist(v=(0.2, 0.0, 0.0), w=0.1), 2.0)
+    tr1 = np.trace(observer.latest_state(2).P)
+    st = observer.latest_statuses()[2]
+    assert tr1 > tr0                                  # prediction only: P grows
+    assert not st.health & Health.RANGES
+    assert st.health & Health.NEIGHBOURS               # the leader is there
+    assert not any(k.startswith("ekf.accepted") for k in st.counters)
+
+
+def test_ranges_shrink_uncertainty_and_wrong_ranges_are_counted(rig):
+    """The counterpart of the above: with a radio the same daemon's P shrinks, and ranges
+    naming vehicles outside the swarm are counted, never used."""
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    lead_veh = rig.vehicle(TrackingVehicle(1, (0.0, 0.0, 0.0, 0.0)))
+    leader = FakeLeader(rig.bus("ranges", 1))
+    observer = rig.bus("ranges")
+    radio_bus = rig.bus("ranges")
+    cfg = config(planner={"max_solve_s": 0.001})
+    rig.daemon(2, cfg, veh, "ranges")
+    assert observer.wait_until(lambda: 2 in observer.latest_states(), WAIT_S)
+    radio = ScriptedRadio(radio_bus, {1: lead_veh, 2: veh}).start()
+    try:
+        from planner.peers import Range
+        radio_bus.publish_range(Range(2, 9, time.time(), 3.0, 0.01))   # unknown vehicle 9
+        pump(leader.twist, 3.0)
+    finally:
+        radio.stop()
+    st = observer.latest_statuses()[2]
+    assert st.health & Health.RANGES
+    assert st.counters.get("ekf.accepted", 0) > 20
+    assert st.counters.get("range.rejected.unknown_vehicle", 0) >= 1
+    assert np.trace(observer.latest_state(2).P) < 0.4 * 3 + 0.3
+
+
+# ---------------------------------------------------------------- solver: late, failed
+def test_late_solves_are_discarded_and_the_vehicle_hovers(rig):
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    leader = FakeLeader(rig.bus("late", 1))
+    observer = rig.bus("late")
+    d = rig.daemon(2, config(planner={"solve_deadline_s": 0.001}), veh, "late")
+    pump(leader.twist, 1.0)
+    assert wait(lambda: (leader.twist() or True) and d.counters().get("solve.late", 0) >= 1)
+    pump(leader.twist, 0.5)
+    c = d.counters()
+    assert c.get("solve.accepted", 0) == 0 and d.plan is None
+    assert observer.latest_plan(2) is None                 # a late plan is never published
+    assert observer.latest_statuses()[2].mode is Mode.WAITING
+    assert not observer.latest_statuses()[2].health & Health.SOLVER
+    assert all(np.all(setpoint_frd(s) == 0) for s in veh.setpoints)
+
+
+def test_failed_solves_keep_the_last_plan_while_valid_then_brake_hold_and_stop(rig):
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    leader = FakeLeader(rig.bus("fail", 1))
+    observer = rig.bus("fail")
+    cfg = config()
+    planner = InjectedFailures(cfg.planner.planner_config(), Role.FOLLOWER, 1,
+                               cfg.planner.objective_enum)
+    d = rig.daemon(2, cfg, veh, "fail", planner=planner)
+    assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0)
+    first = d.plan
+    assert observer.wait_until(lambda: observer.latest_plan(2) is not None, WAIT_S)
+    planner.failing = True     # from now on every solve fails (fault injection)
+    ok = wait(lambda: (leader.twist() or True)
+              and d.counters().get("solve.failed", 0) >= 1, 30.0)
+    assert ok, (d.mode, d.counters(), d.plan, time.time())
+    if d.plan is first and d.plan_valid(time.time()):
+        assert d.mode is Mode.DEGRADED                     # flying the last feasible plan
+    modes = set()
+    ok = wait(lambda: (leader.twist() or True, modes.add(d.mode))
+              and d.counters().get("stream.stopped_after_hold", 0) == 1, 30.0)
+    assert ok, (modes, d.counters(), d.plan, time.time())
+    assert d.plan is first                                  # never replaced by a failed solve
+    assert {Mode.BRAKING, Mode.HOLDING} <= modes
+    assert d.counters()["plan.expired"] == 1
+    # the stream stopped (the autopilot failsafe takes over); the last commands were zero
+    n = len(veh.setpoints)
+    time.sleep(0.5)
+    assert len(veh.setpoints) == n
+    tail = veh.setpoints[-5:]
+    assert all(np.all(setpoint_frd(s) == 0) for s in tail)
+    assert d.link.telemetry().stream == "idle"
+    st = observer.latest_statuses()[2]
+    assert st.mode is Mode.HOLDING and not st.health & Health.PLAN_VALID
+
+
+# ---------------------------------------------------------------- stale neighbour plans
+def test_stale_neighbour_plans_are_ignored_and_counted(rig):
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    lead_bus = rig.bus("stale", 1)
+    leader = FakeLeader(lead_bus)
+    cfg = config(planner={"max_solve_s": 0.001}, safety={"neighbour_plan_max_age_s": 1.0})
+    d = rig.daemon(2, cfg, veh, "stale")
+    old = Plan(1, 1, time.time() - 5.0, 6.0, np.full((4, 6), 0.5), np.zeros(4),
+               np.zeros((4, 4)))
+    lead_bus.publish_plan(old)
+    assert wait(lambda: (leader.twist() or True)
+                and d.counters().get("plan.neighbour_stale", 0) >= 1, 20.0)
+    # and malformed or foreign messages on the plan key are counted, never used
+    sess = lead_bus.session
+    sess.put("cg/stale/plan/1", b"CG\x01\x01garbage")
+    sess.put("cg/stale/plan/3", Plan(1, 5, time.time(), 6.0, np.zeros((4, 6)), np.zeros(4),
+                                     np.zeros((4, 4))).encode())
+    assert wait(lambda: (leader.twist() or True)
+                and d.counters().get("plan.rejected.truncated", 0) >= 1
+                and d.counters().get("plan.rejected.wrong_sender", 0) >= 1)
+    observer = rig.bus("stale")
+    assert observer.wait_until(
+        lambda: 2 in observer.latest_statuses()
+        and observer.latest_statuses()[2].counters.get("plan.rejected.wrong_sender", 0) >= 1,
+        WAIT_S)
