@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m sim.demo
+	$(BIN)/cg-sim experiment --robots 3 --quick --plots out/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

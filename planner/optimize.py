@@ -69,6 +69,8 @@ __all__ = [
     "predict_poses",
     "spanning_tree",
     "local_view",
+    "position_sigma_m",
+    "clearance_m",
     "decentralized_round",
 ]
 
@@ -172,6 +174,8 @@ class NeighbourInfo:
     inv_noise : 1/R_ij + 1/R_ji in 1/(m^2 s) (both directed ranges of the pair).
     tree_edge : True if (i, j) is an edge of the connectivity tree (kept within range).
     prior_info_z : (4, 4) j's P~_j^-1 (only the leader's objective uses it).
+    clearance_m : extra distance kept from j beyond yl, for the uncertainty of the two
+        estimates (the collision constraint acts on estimated positions).
     """
 
     vehicle_id: int
@@ -180,6 +184,7 @@ class NeighbourInfo:
     inv_noise: float
     tree_edge: bool = False
     prior_info_z: np.ndarray | None = None
+    clearance_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -237,6 +242,21 @@ def spanning_tree(positions_m, d_up_m: float = D_UP_M) -> dict[int, int]:
     return parent
 
 
+def position_sigma_m(info_z) -> float:
+    """Largest position standard deviation of an estimate from its z information (m)."""
+    if info_z is None:
+        return 0.0
+    cov = np.linalg.inv(np.asarray(info_z, dtype=float))
+    return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (cov[:3, :3] + cov[:3, :3].T))[-1], 0.0)))
+
+
+def clearance_m(sigma_i_m: float, sigma_j_m: float, n_sigma: float = 2.0,
+                cap_m: float = 1.0) -> float:
+    """Extra collision clearance for two uncertain estimates: n_sigma (sigma_i + sigma_j),
+    capped (an early, very uncertain estimate would otherwise forbid any motion)."""
+    return float(min(n_sigma * (sigma_i_m + sigma_j_m), cap_m))
+
+
 def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
                prior_infos_z: dict | None = None, d_comm_m: float = D_UP_M) -> list[NeighbourInfo]:
     """Robot i's 1-hop view at planning time: the robots within communication range.
@@ -248,6 +268,8 @@ def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
     """
     poses0 = np.asarray(poses0, dtype=float)
     d = np.linalg.norm(poses0[:, :3] - poses0[i, :3], axis=1)
+    infos = prior_infos_z or {}
+    sigma_i = position_sigma_m(infos.get(i))
     out = []
     for j in np.argsort(d):
         j = int(j)
@@ -255,7 +277,7 @@ def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
             continue
         tree = parent.get(i) == j or parent.get(j) == i
         out.append(NeighbourInfo(j, poses0[j], plans.get(j), float(inv_noise[i, j]), tree,
-                                 None if prior_infos_z is None else prior_infos_z.get(j)))
+                                 infos.get(j), clearance_m(sigma_i, position_sigma_m(infos.get(j)))))
     return out
 
 
@@ -445,7 +467,7 @@ def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of
                   ca.Function("lift", [c, p_vec], [init]))
 
 
-def _constraint_block(own_cols, nbr_cols, h, cfg):
+def _constraint_block(own_cols, nbr_cols, h, cfg, clearance):
     """Collision and connectivity constraints to one neighbour, one per sample (>= 0 when
     satisfied): ``d - (yl + L h / 4)`` and ``keep_within - d``.
 
@@ -455,7 +477,7 @@ def _constraint_block(own_cols, nbr_cols, h, cfg):
     problem infeasible).
     """
     d = _distance(own_cols, nbr_cols)[1:]
-    required = cfg.collision_m + cfg.max_closing_speed_m_s * h / 4.0
+    required = cfg.collision_m + clearance + cfg.max_closing_speed_m_s * h / 4.0
     return [d - required, cfg.keep_within_m - d]
 
 
@@ -470,7 +492,7 @@ def _build_local(cfg: PlannerConfig, role: Role, n_slots: int, objective: Object
     slots = []
     for k in range(n_slots):
         slot = {"active": par.add(f"active{k}", 1), "inv_noise": par.add(f"inv_noise{k}", 1),
-                "pos": par.add(f"pos{k}", cfg.n_samples, 3)}
+                "clear": par.add(f"clear{k}", 1), "pos": par.add(f"pos{k}", cfg.n_samples, 3)}
         if role is Role.LEADER:
             slot["ref"] = par.add(f"ref{k}", KAPPA)
             slot["phi"] = par.add(f"phi{k}", KAPPA, KAPPA)
@@ -494,8 +516,8 @@ def _build_local(cfg: PlannerConfig, role: Role, n_slots: int, objective: Object
                                     [s["active"] * s["inv_noise"]], cfg.d_low_m, cfg.d_up_m)
                      for s, pos in zip(slots, nbr_pos)]
         ineq = []
-        for pos in nbr_pos:
-            ineq += _constraint_block(own_pos, pos, h, cfg)
+        for s, pos in zip(slots, nbr_pos):
+            ineq += _constraint_block(own_pos, pos, h, cfg, s["clear"])
         return infos, ineq
 
     def metric_of(infos, samples):
@@ -520,6 +542,7 @@ def _build_central(cfg: PlannerConfig, n_robots: int, objective: Objective) -> _
     m = KAPPA * (n_robots - 1)
     prior = par.add("prior", m, m)
     inv_noise = par.add("inv_noise", n_robots, n_robots)
+    clearance = par.add("clearance", n_robots, n_robots)
     c = ca.SX.sym("c", n_robots * KAPPA * cfg.n_ctrl)
     per = KAPPA * cfg.n_ctrl
     shootings = [_own_samples(c[r * per:(r + 1) * per], poses0[r, :].T, h, cfg)
@@ -540,7 +563,7 @@ def _build_central(cfg: PlannerConfig, n_robots: int, objective: Objective) -> _
                     g_o[bi:bi + KAPPA, bj:bj + KAPPA] += ij
                     g_o[bj:bj + KAPPA, bi:bi + KAPPA] += ij.T
                 g_o[bj:bj + KAPPA, bj:bj + KAPPA] += jj
-                ineq += _constraint_block(samples[i][:3], samples[j][:3], h, cfg)
+                ineq += _constraint_block(samples[i][:3], samples[j][:3], h, cfg, clearance[i, j])
         return [g_o], ineq
 
     def metric_of(infos, samples):
@@ -688,8 +711,11 @@ class LocalPlanner(_Solver):
                 if not (np.isfinite(inv_noise) and inv_noise >= 0):
                     raise ValueError(f"neighbours[{k}].inv_noise: must be finite and >= 0")
                 poses = predict_poses(nb_pose0, nb.plan, t0_s, horizon_s, cfg.n_steps)
+                clear = float(nb.clearance_m)
+                if not (np.isfinite(clear) and clear >= 0):
+                    raise ValueError(f"neighbours[{k}].clearance_m: must be finite and >= 0")
                 values.update({f"active{k}": 1.0, f"inv_noise{k}": inv_noise,
-                               f"pos{k}": poses[:, :3]})
+                               f"clear{k}": clear, f"pos{k}": poses[:, :3]})
                 lbg += [0.0] * n_con + [0.0 if nb.tree_edge else -np.inf] * n_con
                 if self.role is Role.LEADER:
                     prior_j = np.eye(KAPPA) * 0.0 if nb.prior_info_z is None else \
@@ -697,7 +723,8 @@ class LocalPlanner(_Solver):
                     values.update({f"ref{k}": poses[0], f"phi{k}": phi_tilde(poses[0], poses[-1]),
                                    f"prior{k}": prior_j})
             else:
-                values.update({f"active{k}": 0.0, f"inv_noise{k}": 0.0, f"pos{k}": far})
+                values.update({f"active{k}": 0.0, f"inv_noise{k}": 0.0, f"clear{k}": 0.0,
+                               f"pos{k}": far})
                 lbg += [-np.inf] * (2 * n_con)
                 if self.role is Role.LEADER:
                     values.update({f"ref{k}": np.zeros(KAPPA), f"phi{k}": np.eye(KAPPA),
@@ -745,7 +772,7 @@ class CentralPlanner(_Solver):
     def built(self) -> _Built:
         return _build_central(self.cfg, self.n_robots, self.objective)
 
-    def parameters(self, horizon_s, poses0, prior_info_z, inv_noise, tree_edges):
+    def parameters(self, horizon_s, poses0, prior_info_z, inv_noise, tree_edges, clearance=None):
         n = self.n_robots
         m = KAPPA * (n - 1)
         if not (np.isfinite(horizon_s) and horizon_s > 0):
@@ -754,7 +781,9 @@ class CentralPlanner(_Solver):
                   "h": horizon_s / self.cfg.n_steps, "scale": 1.0,
                   "info_scale": max(horizon_s * float(np.sum(inv_noise)) / n, 1.0),
                   "prior": _check_finite("prior_info_z", prior_info_z, (m, m)),
-                  "inv_noise": _check_finite("inv_noise", inv_noise, (n, n))}
+                  "inv_noise": _check_finite("inv_noise", inv_noise, (n, n)),
+                  "clearance": np.zeros((n, n)) if clearance is None
+                  else _check_finite("clearance", clearance, (n, n))}
         lbg = []
         edges = {tuple(sorted(e)) for e in tree_edges}
         for i in range(n):
@@ -770,9 +799,13 @@ class CentralPlanner(_Solver):
 
     def solve(self, t0_s: float, horizon_s: float, poses0, prior_info_z, inv_noise,
               tree_edges=(), initial: Sequence[InputSpline] | None = None,
-              warm: bool = True) -> tuple[PlanResult, list[InputSpline] | None]:
-        """Solve for all robots at once; returns (result of robot 1, all plans in force)."""
-        values, lbg = self.parameters(horizon_s, poses0, prior_info_z, inv_noise, tree_edges)
+              warm: bool = True, clearance=None) -> tuple[PlanResult, list[InputSpline] | None]:
+        """Solve for all robots at once; returns (result of robot 1, all plans in force).
+
+        ``clearance``: optional (N, N) extra collision distances (see :func:`clearance_m`).
+        """
+        values, lbg = self.parameters(horizon_s, poses0, prior_info_z, inv_noise, tree_edges,
+                                      clearance)
         guesses = initial if initial is not None else self.current
         x0 = np.concatenate([_flat(_initial_guess(self.cfg, t0_s, horizon_s,
                                                   None if guesses is None else guesses[r]))

@@ -108,7 +108,10 @@ def test_gradients_of_every_objective_match_finite_differences():
 
 
 def test_decentralized_same_reaches_fraction_of_centralized_lambda_min():
-    """3 robots, same start: exact lambda_min of the whole G~c(-inf, tf) (numpy path)."""
+    """3 robots, same start: exact lambda_min of the whole G~c(-inf, tf) (numpy path).
+
+    K = 12 steps for both (the centralized problem is the slow one, docs/performance.md)."""
+    cfg = op.PlannerConfig(n_steps=12, max_wall_time_s=600.0, max_iter=400)
     q, plans = scenario(7)
     n = 3
     inv = gm.inverse_noise_pairs(R_INTENSITY, n)
@@ -117,12 +120,12 @@ def test_decentralized_same_reaches_fraction_of_centralized_lambda_min():
     prior_x = np.linalg.inv(np.kron(np.eye(n - 1), P0))
 
     def exact_lambda_min(plan_list):
-        h = TF / (10 * CFG.n_steps)
-        u = np.stack([p.zoh_inputs(h, 10 * CFG.n_steps) for p in plan_list], axis=1)
+        h = TF / 240
+        u = np.stack([p.zoh_inputs(h, 240) for p in plan_list], axis=1)
         return np.linalg.eigvalsh(gm.constructability_gramian(q, u, h, noise_var=R_INTENSITY,
                                                               prior_info=prior_x))[0]
 
-    planners = {i: op.LocalPlanner(CFG, op.Role.LEADER if i == 0 else op.Role.FOLLOWER, n - 1,
+    planners = {i: op.LocalPlanner(cfg, op.Role.LEADER if i == 0 else op.Role.FOLLOWER, n - 1,
                                    op.Objective.SAME) for i in range(n)}
 
     def solve_one(i, current):
@@ -131,10 +134,13 @@ def test_decentralized_same_reaches_fraction_of_centralized_lambda_min():
                                  warm=False)
     decentral, rounds = op.decentralized_round(solve_one, plans, range(n), jacobi=False,
                                                max_rounds=3)
-    central = op.CentralPlanner(op.PlannerConfig(max_wall_time_s=120.0), n)
+    central = op.CentralPlanner(cfg, n)
     prior_z = gm.NumpyOps.block_diag([priors[1], priors[2]])
+    sig = [0.0] + [op.position_sigma_m(priors[i]) for i in range(1, n)]
+    clear = np.array([[op.clearance_m(a, b) for b in sig] for a in sig])   # as local_view's
     res, central_plans = central.solve(0.0, TF, q, prior_z, inv, [(p, c) for c, p in parent.items()],
-                                       initial=[plans[i] for i in range(n)], warm=False)
+                                       initial=[plans[i] for i in range(n)], warm=False,
+                                       clearance=clear)
     assert res.status.accepted
     lam_random = exact_lambda_min([plans[i] for i in range(n)])
     lam_dec = exact_lambda_min([decentral[i] for i in range(n)])

@@ -1,0 +1,269 @@
+"""The fast first-order world of the paper's simulations (eq. 1, perfect velocity tracking).
+
+One episode: N robots fly [0, tf] under ZOH inputs at the EKF period Ts; every Ts each
+ordered pair within Du (or every pair, for the non-optimized baseline, as in the paper)
+yields a range of variance r; the EKFs run on those ranges and the robots' own velocities;
+the planner replans every ``replan_period_s`` over the shrinking horizon [t, tf].
+
+:func:`plan_episode` flies the closed loop (planner + EKF) and returns the inputs that were
+executed; :func:`replay` runs the EKF on a given input sequence with a given initial estimate
+and fresh noise.  The experiment executes each planned trajectory with several EKF initial
+conditions (Section VI of the paper), so planning and replaying are separate.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planner import gramian as gm
+from planner import optimize as op
+from planner.estimation import (CentralizedEKF, DecentralizedEKF, EstimationConfig,
+                                RangeMeasurement)
+from planner.model import D_LOW_M, D_UP_M, KAPPA, leader_frame_state, propagate_global, \
+    rigidity_eigenvalue, wrap_angle
+from planner.spline import InputSpline
+
+__all__ = ["EpisodeConfig", "PlannedEpisode", "Replay", "measure_ranges", "plan_episode",
+           "replay", "METRICS"]
+
+METRICS = ("random", "lambda_min", "same", "trace")
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """One kinematic episode.  Defaults: the paper's 3-robot setting where it gives values."""
+
+    ts_s: float = 0.05                 # EKF period (not in the paper; 20 Hz)
+    tf_s: float = 15.0                 # fixed final time (paper)
+    range_var_factor: float = 0.3      # r = factor * Ts m^2 (paper: 0.3 for 3, 0.1 for 8 robots)
+    replan_period_s: float = 3.0       # T_r of the shrinking-horizon replanning
+    min_horizon_s: float = 1.5         # no replanning when less remains
+    d_low_m: float = D_LOW_M
+    d_up_m: float = D_UP_M
+    # experiments measure estimation, not real time: a generous cap (the daemon's is 0.5 s)
+    planner: op.PlannerConfig = field(default_factory=lambda: op.PlannerConfig(max_wall_time_s=30.0))
+
+    @property
+    def r_m2(self) -> float:
+        return self.range_var_factor * self.ts_s
+
+    @property
+    def intensity_m2_s(self) -> float:
+        return self.r_m2 * self.ts_s
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.tf_s / self.ts_s))
+
+    def estimation(self) -> EstimationConfig:
+        return EstimationConfig(ts_s=self.ts_s, range_var_m2=self.r_m2, d_up_m=self.d_up_m)
+
+
+def measure_ranges(q, rng, r_m2: float, d_up_m: float, fully_connected: bool):
+    """Ranges of every ordered pair (i, j), i != j, within Du (or all): {(i, j): d}."""
+    p = q[:, :3]
+    n = p.shape[0]
+    out = {}
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            d = float(np.linalg.norm(p[j] - p[i]))
+            if fully_connected or d <= d_up_m:
+                out[(i, j)] = d + float(rng.normal(0.0, np.sqrt(r_m2)))
+    return out
+
+
+@dataclass
+class PlannedEpisode:
+    """The executed inputs (K, N, 4) of a closed-loop run and what the planner did."""
+
+    metric: str
+    inputs: np.ndarray
+    true_poses: np.ndarray             # (K+1, N, 4)
+    solve_times_s: list[float]
+    solve_status: dict[str, int]
+    min_distance_m: float
+    min_rigidity: float
+    rigidity: np.ndarray               # (K+1,) rigidity eigenvalue along the true trajectory
+
+
+@dataclass
+class Replay:
+    """EKF outcome on one executed trajectory with one initial condition."""
+
+    lambda_max_p: float
+    trace_p: float
+    rmse: float
+    nees: float
+    lambda_max_p_t: np.ndarray        # (K+1,)
+    x_hat: np.ndarray                 # (K+1, N-1, 4)
+
+
+def _decentralized_filters(x0_hat, cfg: EpisodeConfig):
+    est = cfg.estimation()
+    return {i: DecentralizedEKF(i, x0_hat[i - 1], config=est) for i in range(1, x0_hat.shape[0] + 1)}
+
+
+def _step_filters(filters, u, ranges, n):
+    """Predict every follower, then update with the ranges that involve it (neighbours'
+    predicted estimates, Remark 1: the leader's current twist only)."""
+    for i, f in filters.items():
+        f.predict(u[i], u[0])
+    snapshot = {i: (f.x_hat_i, f.P_i) for i, f in filters.items()}
+    for i, f in filters.items():
+        meas = []
+        for (a, b), d in ranges.items():
+            if i not in (a, b):
+                continue
+            other = b if a == i else a
+            if other == 0:
+                meas.append(RangeMeasurement(d, 0))
+            else:
+                meas.append(RangeMeasurement(d, other, *snapshot[other]))
+        if meas:
+            f.update(meas)
+
+
+def _decentralized_p(filters):
+    blocks = [filters[i].P_i for i in sorted(filters)]
+    return gm.NumpyOps.block_diag(blocks)
+
+
+def _central_update(ekf: CentralizedEKF, ranges):
+    if ranges:
+        pairs = list(ranges.keys())
+        ekf.update(pairs, np.array([ranges[p] for p in pairs]))
+
+
+def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
+                 cfg: EpisodeConfig) -> PlannedEpisode:
+    """Fly the closed loop: EKF + replanning with ``metric`` (one of :data:`METRICS`).
+
+    ``random`` executes the initial plans with the sensing graph taken as fully connected
+    (the paper's baseline).  ``same``/``trace`` use the decentralized EKF and each robot's
+    local planner (Jacobi: every robot plans with its neighbours' previous plans);
+    ``lambda_min`` the centralized EKF and planner.
+    """
+    if metric not in METRICS:
+        raise ValueError(f"metric: expected one of {METRICS}, got {metric!r}")
+    q0 = np.asarray(q0, dtype=float)
+    n = q0.shape[0]
+    k_steps, ts = cfg.n_steps, cfg.ts_s
+    plans = {i: initial_plans[i] for i in range(n)}
+    inv = gm.inverse_noise_pairs(cfg.intensity_m2_s, n)
+    est = cfg.estimation()
+    central = metric == "lambda_min"
+    if central:
+        ekf = CentralizedEKF(n, x0_hat, config=est)
+        cplanner = op.CentralPlanner(cfg.planner, n)
+    else:
+        filters = _decentralized_filters(x0_hat, cfg)
+        objective = op.Objective.TRACE if metric == "trace" else op.Objective.SAME
+        planners = {i: op.LocalPlanner(cfg.planner, op.Role.LEADER if i == 0 else op.Role.FOLLOWER,
+                                       n - 1, objective) for i in range(n)}
+    q = q0.copy()
+    inputs = np.zeros((k_steps, n, KAPPA))
+    true = np.zeros((k_steps + 1, n, KAPPA))
+    true[0] = q
+    solve_times, status = [], {}
+    replan_every = max(1, int(round(cfg.replan_period_s / ts)))
+    for k in range(k_steps):
+        t = k * ts
+        horizon = cfg.tf_s - t
+        if metric != "random" and k % replan_every == 0 and horizon >= cfg.min_horizon_s:
+            if central:
+                x_hat = ekf.x_hat
+                poses0 = np.vstack([np.zeros(KAPPA), x_hat])
+                rel_yaw = x_hat[:, 3]
+                prior = gm.prior_info_z_full(np.linalg.inv(ekf.P), rel_yaw)
+                parent = op.spanning_tree(poses0[:, :3], cfg.d_up_m)
+                sig = [0.0] + [op.position_sigma_m(np.linalg.inv(ekf.P_i(i))) for i in range(1, n)]
+                clear = np.array([[op.clearance_m(a, b) for b in sig] for a in sig])
+                res, all_plans = cplanner.solve(t, horizon, poses0, prior, inv,
+                                                [(p, c) for c, p in parent.items()],
+                                                initial=None if k else [plans[i] for i in range(n)],
+                                                warm=k > 0, clearance=clear)
+                solve_times.append(res.solve_time_s)
+                status[res.status.value] = status.get(res.status.value, 0) + 1
+                if all_plans is not None:
+                    plans = {i: all_plans[i] for i in range(n)}
+            else:
+                poses0 = np.vstack([np.zeros(KAPPA)] + [filters[i].x_hat_i for i in range(1, n)])
+                priors = {i: filters[i].info_z() for i in range(1, n)}
+                parent = op.spanning_tree(poses0[:, :3], cfg.d_up_m)
+                # one asynchronous (Gauss-Seidel) round: each robot plans with the latest
+                # plans of its neighbours, as staggered replanning on vehicles would
+                for i in range(n):
+                    view = op.local_view(i, poses0, plans, inv, parent, priors, cfg.d_up_m)
+                    if not view:
+                        continue
+                    res = planners[i].solve(t, horizon, poses0[i], priors.get(i), view,
+                                            initial=plans[i] if k == 0 else None,
+                                            warm=k > 0)
+                    solve_times.append(res.solve_time_s)
+                    status[res.status.value] = status.get(res.status.value, 0) + 1
+                    if res.plan is not None:
+                        plans[i] = res.plan
+        u = np.stack([plans[i].evaluate_clamped(t + 0.5 * ts)[0] for i in range(n)])
+        inputs[k] = u
+        q = propagate_global(q, u[None], ts)[1]
+        true[k + 1] = q
+        ranges = measure_ranges(q, rng, cfg.r_m2, cfg.d_up_m, fully_connected=metric == "random")
+        if central:
+            ekf.predict(u)
+            _central_update(ekf, ranges)
+        else:
+            _step_filters(filters, u, ranges, n)
+    dist = np.linalg.norm(true[:, :, None, :3] - true[:, None, :, :3], axis=-1)
+    iu = np.triu_indices(n, 1)
+    rig = np.array([rigidity_eigenvalue(true[k, :, :3], cfg.d_low_m, cfg.d_up_m)
+                    for k in range(0, k_steps + 1)])
+    return PlannedEpisode(metric, inputs, true, solve_times, status,
+                          float(dist[:, iu[0], iu[1]].min()), float(rig.min()), rig)
+
+
+def replay(q0, inputs, x0_hat, rng, cfg: EpisodeConfig, fully_connected: bool,
+           centralized: bool = False) -> Replay:
+    """Run the EKF on an executed input sequence with fresh range noise."""
+    q0 = np.asarray(q0, dtype=float)
+    n = q0.shape[0]
+    est = cfg.estimation()
+    true = propagate_global(q0, inputs, cfg.ts_s)
+    x_true = leader_frame_state(true)
+    if centralized:
+        ekf = CentralizedEKF(n, x0_hat, config=est)
+    else:
+        filters = _decentralized_filters(x0_hat, cfg)
+    lam = np.zeros(inputs.shape[0] + 1)
+    x_hat = np.zeros((inputs.shape[0] + 1, n - 1, KAPPA))
+
+    def state():
+        if centralized:
+            return ekf.x_hat, ekf.P
+        return np.stack([filters[i].x_hat_i for i in range(1, n)]), _decentralized_p(filters)
+    xh, p = state()
+    lam[0], x_hat[0] = np.linalg.eigvalsh(p)[-1], xh
+    for k in range(inputs.shape[0]):
+        ranges = measure_ranges(true[k + 1], rng, cfg.r_m2, cfg.d_up_m, fully_connected)
+        if centralized:
+            ekf.predict(inputs[k])
+            _central_update(ekf, ranges)
+        else:
+            _step_filters(filters, inputs[k], ranges, n)
+        xh, p = state()
+        lam[k + 1], x_hat[k + 1] = np.linalg.eigvalsh(p)[-1], xh
+    err = x_hat[-1] - x_true[-1]
+    err[:, 3] = wrap_angle(err[:, 3])
+    e = err.ravel()
+    return Replay(float(lam[-1]), float(np.trace(p)), float(np.sqrt(np.mean(e * e))),
+                  float(e @ np.linalg.solve(p, e)), lam, x_hat)
+
+
+def timed(fn, *args, **kwargs):
+    start = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - start
