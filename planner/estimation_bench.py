@@ -191,7 +191,7 @@ def _time_call(fn, n_rep: int) -> float:
     return best * 1e6
 
 
-def bench(n_rep: int = 300, seed: int = 0) -> list[dict]:
+def bench(n_rep: int = 300, seed: int = 0, with_batch: bool = True) -> list[dict]:
     """Microseconds per filter step (predict + update of one period's ranges).
 
     "steady state" is the filter after its initialization (first-estimate Jacobians, one
@@ -240,6 +240,8 @@ def bench(n_rep: int = 300, seed: int = 0) -> list[dict]:
 
         rows.append({"case": f"centralized, {n} robots ({len(d)} ranges, 28 states), {phase}",
                      "us_per_step": _time_call(cstep, max(10, n_rep // 5))})
+    if not with_batch:
+        return rows
     # one batch solve: 8 robots, 8 s of history
     cfg_b = EstimationConfig(d_up_m=np.inf, batch_times_s=(8.0,))
     k_steps = int(round(8.0 / cfg_b.ts_s))
@@ -290,16 +292,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=300, help="steps per timing sample")
     ap.add_argument("--nees", type=int, default=0, metavar="RUNS",
                     help="also run a Monte Carlo NEES study with RUNS runs (3 robots, 15 s)")
+    ap.add_argument("--no-batch", action="store_true", help="skip timing the batch solve")
     args = ap.parse_args(argv)
-    rows = bench(args.repeat)
+    rows = bench(args.repeat, with_batch=not args.no_batch)
     study = nees_study(args.nees) if args.nees > 0 else None
     if args.json:
         json.dump({"timing": rows, "nees": study}, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
-    print(f"{'case':<52} {'us/step':>10}")
+    width = max(len(r["case"]) for r in rows)
+    print(f"{'case':<{width}} {'us/step':>10}")
     for r in rows:
-        print(f"{r['case']:<52} {r['us_per_step']:>10.1f}")
+        print(f"{r['case']:<{width}} {r['us_per_step']:>10.1f}")
     if study is not None:
         print(f"\nMonte Carlo: {study['n_runs']} runs, {study['n_robots']} robots, "
               f"tf = {study['tf_s']} s, Ts = {study['ts_s']} s")

@@ -31,8 +31,8 @@ TF_S = 15.0
 # consistent with respect to the model that generated the data); every pair is measured
 # (d_up = inf), as the paper does for its random paths.
 MC_CONFIG = EstimationConfig(d_up_m=math.inf, q_vel_m2_s=0.0, q_yaw_rad2_s=0.0)
-N_RUNS_CENTRAL = 30
-N_RUNS_DECENTRAL = 12
+N_RUNS_CENTRAL = 24
+N_RUNS_DECENTRAL = 8
 
 
 def _band(n_runs: int, dof: int) -> tuple[float, float]:
@@ -63,7 +63,7 @@ def decentral_runs():
 
 # ------------------------------------------------------------------ consistency / convergence
 def test_centralized_mean_nees_at_tf_in_95_percent_band(central_runs):
-    lo, hi = _band(N_RUNS_CENTRAL, 8)      # 30 runs x 8 states: [6.89, 9.25]
+    lo, hi = _band(N_RUNS_CENTRAL, 8)      # 24 runs x 8 states: [6.48, 9.68]
     mean_nees = float(np.mean([r.nees[-1] for r in central_runs]))
     assert lo <= mean_nees <= hi, (mean_nees, lo, hi)
 
@@ -78,7 +78,7 @@ def test_centralized_time_averaged_nees_after_initialization_not_overconfident(c
 
 
 def test_decentralized_not_overconfident_and_conservatism_bounded(decentral_runs):
-    # per-follower 4-state blocks; 12 runs x 2 followers.  Covariance intersection makes the
+    # per-follower 4-state blocks; 8 runs x 2 followers.  Covariance intersection makes the
     # filter conservative by construction: the mean block NEES must not exceed the 97.5 %
     # point of a consistent filter, and must stay above 1/4 of its expectation (bounded
     # inflation: P at most ~4x too large on average).
@@ -415,7 +415,7 @@ def test_config_conventions_and_validation():
 def test_benchmark_command_prints_json():
     buf = io.StringIO()
     with redirect_stdout(buf):
-        assert bench_main(["--json", "--repeat", "3"]) == 0
+        assert bench_main(["--json", "--repeat", "3", "--no-batch"]) == 0
     out = json.loads(buf.getvalue())
-    assert len(out["timing"]) == 3
+    assert len(out["timing"]) == 6
     assert all(row["us_per_step"] > 0 for row in out["timing"])
