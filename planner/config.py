@@ -127,10 +127,12 @@ class EstimationSection:
     range_var_m2: float | None = None       # None: paper's 0.3 * Ts (discrete variance)
     p0_diag: tuple[float, float, float, float] = (0.4, 0.4, 0.4, 0.3)   # paper P0
     gate_sigma: float = 4.0                 # innovation gate (Crazyflie LPS: 4 sigma)
-    lag_s: float | None = None              # EKF runs this far behind now; None: Ts
+    lag_s: float = 0.1                      # EKF runs this far behind now (late ranges)
     neighbour_state_max_age_s: float = 0.2  # a neighbour estimate older than this is unused
     twist_max_age_s: float = 0.25           # leader twist older: predicted with zero twist
     range_timeout_s: float = 1.0            # no accepted range for this long: RANGES unhealthy
+    q_vel_m2_s: float = 1e-3                # process noise: telemetry velocity error intensity
+    q_yaw_rad2_s: float = 1e-4              # process noise: yaw-rate error intensity
 
     def __post_init__(self) -> None:
         _number("estimation.ts_s", self.ts_s, lo=0.001, hi=1.0)
@@ -142,14 +144,15 @@ class EstimationSection:
         object.__setattr__(self, "p0_diag", tuple(
             _number("estimation.p0_diag", v, lo=0.0, lo_open=True) for v in p0))
         _number("estimation.gate_sigma", self.gate_sigma, lo=0.0, lo_open=True)
-        if self.lag_s is not None:
-            _number("estimation.lag_s", self.lag_s, lo=0.0, hi=1.0)
+        _number("estimation.lag_s", self.lag_s, lo=0.0, hi=1.0)
         for name in ("neighbour_state_max_age_s", "twist_max_age_s", "range_timeout_s"):
             _number(f"estimation.{name}", getattr(self, name), lo=0.0, lo_open=True)
+        for name in ("q_vel_m2_s", "q_yaw_rad2_s"):
+            _number(f"estimation.{name}", getattr(self, name), lo=0.0)
 
     @property
     def lag(self) -> float:
-        return self.ts_s if self.lag_s is None else float(self.lag_s)
+        return float(self.lag_s)
 
     @property
     def r_m2(self) -> float:
@@ -176,6 +179,8 @@ class PlanningSection:
     min_horizon_s: float = 2.0         # fixed_tf: no replanning below this remaining time
     max_solve_s: float = 0.5           # IPOPT wall-time cap
     solve_deadline_s: float | None = None  # result later than t0 + this is late; None: T_r
+    initial_guess: str = "random"      # first solve from a random path (paper) or "zero"
+    seed: int = 0                      # of the random initial guess (plus the vehicle id)
 
     def __post_init__(self) -> None:
         _choice("planner.objective", self.objective, ("same", "trace"))
@@ -202,6 +207,8 @@ class PlanningSection:
         _number("planner.max_solve_s", self.max_solve_s, lo=0.0, lo_open=True)
         if self.solve_deadline_s is not None:
             _number("planner.solve_deadline_s", self.solve_deadline_s, lo=0.0, lo_open=True)
+        _choice("planner.initial_guess", self.initial_guess, ("random", "zero"))
+        _integer("planner.seed", self.seed, lo=0)
 
     @property
     def deadline_s(self) -> float:
@@ -301,7 +308,8 @@ class SwarmConfig:
         e = self.estimation
         return EstimationConfig(ts_s=e.ts_s, range_var_m2=e.range_var_m2, p0_diag=e.p0_diag,
                                 d_up_m=self.planner.d_up_m, gate_sigma=e.gate_sigma,
-                                max_neighbor_age_s=e.neighbour_state_max_age_s)
+                                max_neighbor_age_s=e.neighbour_state_max_age_s,
+                                q_vel_m2_s=e.q_vel_m2_s, q_yaw_rad2_s=e.q_yaw_rad2_s)
 
     @property
     def range_intensity_m2_s(self) -> float:

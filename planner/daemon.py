@@ -61,6 +61,7 @@ class SolveJob:
     neighbours: tuple[NeighbourInfo, ...]
     x_hat: np.ndarray
     P: np.ndarray
+    initial: InputSpline | None = None
 
 
 class SolverWorker:
@@ -136,7 +137,7 @@ class SolverWorker:
             try:
                 res: PlanResult | Exception = self.planner.solve(
                     job.t0_s, job.horizon_s, job.own_pose0, job.own_prior_info_z,
-                    list(job.neighbours))
+                    list(job.neighbours), initial=job.initial)
             except Exception as exc:  # a solver bug must not kill the daemon
                 log.exception("solve raised")
                 res = exc
@@ -246,6 +247,11 @@ class Daemon:
         self._plan_seen: dict[int, tuple[int, float]] = {}   # neighbour -> (seq, first seen)
         self.plan_publications: list[tuple[int, float]] = []  # (seq, t) of own plans
         self.plan_uses: list[tuple[int, int, float, float]] = []  # (nbr, seq, seen, used)
+        self._own_hist: collections.deque = collections.deque(maxlen=64)    # (t, u own)
+        self._twist_hist: collections.deque = collections.deque(maxlen=64)  # (t, u leader)
+        self._last_twist_t = -math.inf
+        self._state_hist: dict[int, collections.deque] = {}
+        self._rng = np.random.default_rng(config.planner.seed + vehicle_id)
         self._lock = threading.Lock()
         self._started = False
         on_message = getattr(bus, "on_message", None)
@@ -335,6 +341,8 @@ class Daemon:
         self._last_now = now
         tel = self.link.telemetry()
         u_own = self._own_twist(tel)
+        t_sample = now - (tel.velocity_age_s if math.isfinite(tel.velocity_age_s) else 0.0)
+        self._own_hist.append((min(t_sample, now), u_own))
         if not tel.link_alive:
             self._counters["link.not_alive_ticks"] += 1
         elif not self._stream_started:
@@ -345,8 +353,10 @@ class Daemon:
             self._engage()
         # estimation (followers) / leader twist
         if self.is_leader:
+            t_tw = max(self._last_twist_t + 1e-6, min(t_sample, now))
+            self._last_twist_t = t_tw
             self._publish(self.bus.publish_twist, LeaderTwist(
-                self.vehicle_id, now, tuple(float(v) for v in u_own[:3]), float(u_own[3])))
+                self.vehicle_id, t_tw, tuple(float(v) for v in u_own[:3]), float(u_own[3])))
             self._drain_ranges_leader(now)
         else:
             self._estimate(now, u_own)
@@ -374,13 +384,35 @@ class Daemon:
         self._counters["telemetry.velocity_stale"] += 1
         return self._last_cmd.copy()   # best knowledge: what we command
 
-    def _leader_twist(self, now: float) -> np.ndarray:
+    def _record_twist(self) -> None:
         tw = self.bus.latest_twist()
-        age = self.config.estimation.twist_max_age_s
-        if tw is not None and now - age <= tw.t_s <= now + age:
-            return np.array([*tw.v_body_flu_m_s, tw.yaw_rate_rad_s], dtype=float)
-        self._counters["twist.stale"] += 1
-        return np.zeros(4)
+        if tw is not None and (not self._twist_hist or tw.t_s > self._twist_hist[-1][0]):
+            self._twist_hist.append((tw.t_s, np.array([*tw.v_body_flu_m_s, tw.yaw_rate_rad_s],
+                                                      dtype=float)))
+
+    @staticmethod
+    def _input_at(hist, t_s: float, max_age_s: float) -> np.ndarray | None:
+        """The sample in force at ``t_s`` (the latest one not after it; else the earliest
+        one), if it is within ``max_age_s`` of ``t_s``."""
+        best = None
+        for t, u in hist:
+            if t <= t_s + 1e-9:
+                best = (t, u)
+            elif best is None:
+                best = (t, u)
+                break
+            else:
+                break
+        if best is None or abs(best[0] - t_s) > max_age_s:
+            return None
+        return best[1]
+
+    def _twist_for(self, t_s: float, est) -> np.ndarray:
+        u = self._input_at(self._twist_hist, t_s, est.twist_max_age_s)
+        if u is None:
+            self._counters["twist.stale"] += 1
+            return np.zeros(4)
+        return u
 
     # -- estimation
     def _drain_ranges_leader(self, now: float) -> None:
@@ -403,16 +435,22 @@ class Daemon:
                 self._counters["range.rejected.unknown_vehicle"] += 1
                 continue
             self._range_buf.append(r)
+        self._record_states(now)
         steps = int(math.floor((target - ekf.t_s) / ts + 1e-9))
         if steps <= 0:
             return
-        u_lead = self._leader_twist(now)
+        self._record_twist()
+        est = self.config.estimation
         if steps > _MAX_CATCHUP_STEPS:   # the loop was stalled: one long prediction
             self._counters["ekf.catchup_jumps"] += 1
-            ekf.predict(u_own, u_lead, dt_s=(steps - 1) * ts)
+            ekf.predict(u_own, self._twist_for(ekf.t_s, est), dt_s=(steps - 1) * ts)
             steps = 1
         for _ in range(steps):
-            if not ekf.predict(u_own, u_lead):
+            mid = ekf.t_s + 0.5 * ts     # ZOH over the step: the inputs in force at its middle
+            u_i = self._input_at(self._own_hist, mid, self.config.safety.telemetry_max_age_s)
+            if u_i is None:
+                u_i = u_own
+            if not ekf.predict(u_i, self._twist_for(mid, est)):
                 self._counters["ekf.predict_failed"] += 1
                 return
             self._update_ranges(ekf, now)
@@ -433,8 +471,7 @@ class Daemon:
         if not use:
             return
         meas = []
-        states = self.bus.latest_fresh(Kind.STATE, ekf.t_s,
-                                       self.config.estimation.neighbour_state_max_age_s)
+        states = {j: self._state_near(j, ekf.t_s) for j in self._state_hist}
         for r in use:
             other = r.peer_id if r.measurer_id == self.vehicle_id else r.measurer_id
             j = self.config.swarm.index_of(other)
@@ -453,6 +490,27 @@ class Daemon:
             self._counters[f"ekf.{s.value}"] += 1
         if result.n_accepted:
             self._last_range_ok_s = now
+
+    def _record_states(self, now: float) -> None:
+        """Keep the last few states of each neighbour, so that a range update uses the
+        neighbour estimate of its own step (not one that is ahead of the filter)."""
+        age = self.config.estimation.neighbour_state_max_age_s + self.config.estimation.lag
+        for j, st in self.bus.latest_fresh(Kind.STATE, now, age + 1.0).items():
+            h = self._state_hist.setdefault(j, collections.deque(maxlen=16))
+            if not h or st.t_s > h[-1].t_s:
+                h.append(st)
+
+    def _state_near(self, j: int, t_s: float) -> State | None:
+        """Neighbour j's latest state not after ``t_s`` (+ tolerance) and not older than
+        ``estimation.neighbour_state_max_age_s``; None if there is none."""
+        tol, age = self._est_cfg.tolerance_s, self.config.estimation.neighbour_state_max_age_s
+        best = None
+        for st in self._state_hist.get(j, ()):
+            if st.t_s <= t_s + tol:
+                best = st
+        if best is None or best.t_s < t_s - age:
+            return None
+        return best
 
     # -- neighbours
     def _fresh_states(self, now: float) -> dict[int, State]:
@@ -549,7 +607,14 @@ class Daemon:
         else:
             x_hat, P = self.ekf.x_hat_i, _sym(self.ekf.P_i)
             pose0, own_prior = x_hat, self.ekf.info_z()
-        job = SolveJob(now, horizon, pose0, own_prior, tuple(infos), x_hat, P)
+        initial = None
+        if self.planner.current is None and pc.initial_guess == "random":
+            # zero inputs are a stationary point of the objective when everyone hovers:
+            # the first solve starts from a random path (the paper's protocol)
+            lo, hi = pc.u_low, pc.u_up
+            ctrl = self._rng.uniform(0.5 * lo, 0.5 * hi, (4, pc.n_ctrl))
+            initial = InputSpline(now, horizon, ctrl, pc.degree)
+        job = SolveJob(now, horizon, pose0, own_prior, tuple(infos), x_hat, P, initial)
         if self.worker.submit(job):
             self._counters["solve.submitted"] += 1
             self._next_replan_s = now + pc.replan_period_s

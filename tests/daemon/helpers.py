@@ -7,6 +7,7 @@ MAVLink 2 peer on UDP loopback); the radio publishes through a real PeerBus.
 
 from __future__ import annotations
 
+import collections
 import math
 import socket
 import threading
@@ -67,6 +68,7 @@ class TrackingVehicle(ScriptedVehicle):
         self._plock = threading.Lock()
         self._t_last = time.time()
         self._phys = threading.Thread(target=self._physics, daemon=True)
+        self._history: collections.deque = collections.deque(maxlen=4000)   # 20 s at 200 Hz
 
     def start(self, peer=None):
         super().start(peer)
@@ -96,6 +98,7 @@ class TrackingVehicle(ScriptedVehicle):
         self._pose[1] += (s * v[0] + c * v[1]) * dt
         self._pose[2] += v[2] * dt
         self._pose[3] += w * dt
+        self._history.append((t, self._pose.copy()))
 
     def _physics(self) -> None:
         while not self._stop.is_set():
@@ -107,6 +110,15 @@ class TrackingVehicle(ScriptedVehicle):
         with self._plock:
             self._advance(time.time())
             return self._pose.copy()
+
+    def pose_at(self, t_s: float) -> np.ndarray:
+        """The true pose at time ``t_s`` (nearest 5 ms sample of the last 20 s)."""
+        with self._plock:
+            self._advance(time.time())
+            if not self._history or t_s >= self._history[-1][0]:
+                return self._pose.copy()
+            best = min(self._history, key=lambda e: abs(e[0] - t_s))
+            return best[1].copy()
 
     def last_setpoints(self, n: int):
         with self._cond:
