@@ -104,7 +104,8 @@ def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig)
         for vid in ids:
             st = observer.latest_statuses()[vid]
             assert st.mode in (Mode.RUNNING, Mode.DEGRADED), (vid, st)
-            assert set(st.neighbour_ids) == set(ids) - {vid}
+            # neighbours: fresh and within Du of the estimate (vehicles move: a subset)
+            assert st.neighbour_ids and set(st.neighbour_ids) <= set(ids) - {vid}, st
         # cg-planner status sees every vehicle
         status = subprocess.run(_command() + ["status", "--swarm", swarm, "--once", "--json",
                                                "--interval", "1.0"] + hub.cli_args(),
@@ -114,9 +115,9 @@ def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig)
         assert set(ids) <= set(rows)
         assert all(rows[i]["alive"] and rows[i]["mode"] in ("running", "degraded") for i in ids)
         assert all(rows[i]["rates_hz"]["state"] > 5 for i in ids if i != 1)
-        # SIGTERM: zero velocity, stream stopped, STOPPED status, token withdrawn, exit 0
+        # SIGTERM (SIGINT for vehicle 2): zero velocity, stream stopped, token withdrawn, exit 0
         for i in ids:
-            procs[i][0].send_signal(signal.SIGTERM)
+            procs[i][0].send_signal(signal.SIGINT if i == 2 else signal.SIGTERM)
         for i in ids:
             assert procs[i][0].wait(timeout=30) == 0, (tmp_path / f"daemon{i}.log").read_text()
         assert observer.wait_until(lambda: not (set(ids) & observer.alive()), WAIT_S)
