@@ -258,13 +258,16 @@ def clearance_m(sigma_i_m: float, sigma_j_m: float, n_sigma: float = 2.0,
 
 
 def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
-               prior_infos_z: dict | None = None, d_comm_m: float = D_UP_M) -> list[NeighbourInfo]:
+               prior_infos_z: dict | None = None, d_comm_m: float = D_UP_M,
+               clearance_sigmas: float = 2.0) -> list[NeighbourInfo]:
     """Robot i's 1-hop view at planning time: the robots within communication range.
 
     ``poses0`` (N, 4): poses at t in the fixed frame (leader: zeros, others: estimates);
     ``plans``: latest plan per robot (missing or None: predicted to hover); ``inv_noise``:
     (N, N) from planner.gramian.inverse_noise_pairs; ``parent``: connectivity tree
-    (:func:`spanning_tree`); ``prior_infos_z``: P~_j^-1 per robot (for the leader's objective).
+    (:func:`spanning_tree`); ``prior_infos_z``: P~_j^-1 per robot (for the leader's objective
+    and the collision clearance, ``clearance_sigmas`` standard deviations, see
+    :func:`clearance_m`).
     """
     poses0 = np.asarray(poses0, dtype=float)
     d = np.linalg.norm(poses0[:, :3] - poses0[i, :3], axis=1)
@@ -277,7 +280,8 @@ def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
             continue
         tree = parent.get(i) == j or parent.get(j) == i
         out.append(NeighbourInfo(j, poses0[j], plans.get(j), float(inv_noise[i, j]), tree,
-                                 infos.get(j), clearance_m(sigma_i, position_sigma_m(infos.get(j)))))
+                                 infos.get(j), clearance_m(sigma_i, position_sigma_m(infos.get(j)),
+                                                           clearance_sigmas)))
     return out
 
 

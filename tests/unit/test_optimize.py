@@ -110,8 +110,8 @@ def test_gradients_of_every_objective_match_finite_differences():
 def test_decentralized_same_reaches_fraction_of_centralized_lambda_min():
     """3 robots, same start: exact lambda_min of the whole G~c(-inf, tf) (numpy path).
 
-    K = 12 steps for both (the centralized problem is the slow one, docs/performance.md)."""
-    cfg = op.PlannerConfig(n_steps=12, max_wall_time_s=600.0, max_iter=400)
+    The centralized problem is the slow one (docs/performance.md): generous caps."""
+    cfg = op.PlannerConfig(max_wall_time_s=600.0, max_iter=400)
     q, plans = scenario(7)
     n = 3
     inv = gm.inverse_noise_pairs(R_INTENSITY, n)
@@ -129,18 +129,15 @@ def test_decentralized_same_reaches_fraction_of_centralized_lambda_min():
                                    op.Objective.SAME) for i in range(n)}
 
     def solve_one(i, current):
-        nbrs = op.local_view(i, q, current, inv, parent, priors)
+        nbrs = op.local_view(i, q, current, inv, parent, priors, clearance_sigmas=0.0)
         return planners[i].solve(0.0, TF, q[i], priors.get(i), nbrs, initial=current[i],
                                  warm=False)
     decentral, rounds = op.decentralized_round(solve_one, plans, range(n), jacobi=False,
                                                max_rounds=3)
     central = op.CentralPlanner(cfg, n)
     prior_z = gm.NumpyOps.block_diag([priors[1], priors[2]])
-    sig = [0.0] + [op.position_sigma_m(priors[i]) for i in range(1, n)]
-    clear = np.array([[op.clearance_m(a, b) for b in sig] for a in sig])   # as local_view's
     res, central_plans = central.solve(0.0, TF, q, prior_z, inv, [(p, c) for c, p in parent.items()],
-                                       initial=[plans[i] for i in range(n)], warm=False,
-                                       clearance=clear)
+                                       initial=[plans[i] for i in range(n)], warm=False)
     assert res.status.accepted
     lam_random = exact_lambda_min([plans[i] for i in range(n)])
     lam_dec = exact_lambda_min([decentral[i] for i in range(n)])

@@ -1,0 +1,94 @@
+"""The Monte Carlo harness on a tiny seeded protocol (not the paper's tables)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from planner.model import is_connected, sensing_graph
+from planner.optimize import PlannerConfig
+from sim import experiment as ex
+from sim.kinematic import EpisodeConfig
+
+TINY = ex.Protocol(n_robots=3, n_configs=1, n_paths=1, n_inits=2, metrics=("random", "same"),
+                   seed=3, episode=EpisodeConfig(tf_s=3.0, replan_period_s=1.5, min_horizon_s=1.0,
+                                                 planner=PlannerConfig(n_steps=8,
+                                                                       max_wall_time_s=60.0)))
+
+
+@pytest.fixture(scope="module")
+def tiny_run():
+    return ex.run_protocol(TINY, jobs=1)
+
+
+def test_tiny_protocol_is_deterministic_and_complete(tiny_run):
+    records, series = tiny_run
+    again, _ = ex.run_protocol(TINY, jobs=1)
+    timing = {"plan_wall_s", "solve_time_median_s", "solve_time_p90_s", "solve_time_max_s"}
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in timing} for r in rs]  # noqa: E731
+    assert strip(records) == strip(again)
+    assert len(records) == 1 * 1 * 2 * 2
+    for r in records:
+        for key in ("lambda_max_P_tf", "trace_P_tf", "rmse", "nees", "min_distance_m",
+                    "min_rigidity_eigenvalue"):
+            assert math.isfinite(r[key]) and r[key] >= 0
+        assert r["trace_P_tf"] >= r["lambda_max_P_tf"]
+        if r["metric"] == "same":
+            assert r["n_solves"] > 0 and r["solve_time_median_s"] > 0
+        else:
+            assert r["n_solves"] == 0
+    assert set(series) == {"random", "same"}
+
+
+def test_estimation_improves_over_the_prior(tiny_run):
+    records, _ = tiny_run
+    # P0 has lambda_max 0.4; 3 s of ranges at r = 0.3 Ts leave far less
+    assert all(r["lambda_max_P_tf"] < 0.4 for r in records)
+
+
+def test_summary_and_table(tiny_run):
+    records, _ = tiny_run
+    summary = ex.summarize(records, TINY.metrics)
+    assert summary["random"]["ratio_random_over"]["rmse"] == pytest.approx(1.0)
+    means = [r["rmse"] for r in records if r["metric"] == "same"]
+    assert summary["same"]["rmse"]["mean"] == pytest.approx(np.mean(means))
+    table = ex.markdown_table(summary, 3)
+    assert table.count("\n") == 3 and "| same |" in table and "0.04660" not in table
+    assert "0.0466" in table        # the paper's value beside ours
+
+
+def test_plots_are_written(tiny_run, tmp_path):
+    _, series = tiny_run
+    files = ex.write_plots(series, TINY, str(tmp_path))
+    assert len(files) == 3
+    for f in files:
+        with open(f, "rb") as fh:
+            assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_initial_configurations_are_connected():
+    for n in (3, 8):
+        for q in ex.initial_configurations(n, 4):
+            assert q.shape == (n, 4)
+            assert is_connected(sensing_graph(q[:, :3]))
+            d = np.linalg.norm(q[:, None, :3] - q[None, :, :3], axis=-1)
+            assert d[np.triu_indices(n, 1)].min() >= 1.5
+
+
+def test_cli_rejects_bad_input_without_traceback(capsys):
+    from sim.cli import main
+    with pytest.raises(SystemExit) as exc:
+        main(["experiment", "--metrics", "foo"])
+    assert exc.value.code == 2
+    assert "expected a comma list" in capsys.readouterr().err
+    assert main(["experiment", "--replan-period", "-1", "--quick"]) == 2
+
+
+def test_protocol_validation():
+    with pytest.raises(ValueError, match="metrics"):
+        ex.Protocol(metrics=("nope",))
+    with pytest.raises(ValueError, match="n_paths"):
+        ex.Protocol(n_paths=0)
