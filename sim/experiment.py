@@ -184,27 +184,21 @@ def run_protocol(proto: Protocol, jobs: int = 1, progress=None):
     tasks = [(proto, ci, pi, m) for ci in range(proto.n_configs) for pi in range(proto.n_paths)
              for m in proto.metrics]
     records, series = [], {}
-    done = 0
-    if jobs > 1:
-        ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
-        with ctx.Pool(jobs) as pool:
-            results = pool.imap_unordered(_task, tasks)
-            for key, recs, ser in results:
-                records += recs
-                if key[0] == 0 and key[1] == 0:
-                    series[key[2]] = ser
-                done += 1
-                if progress:
-                    progress(done, len(tasks))
-    else:
-        for t in tasks:
-            key, recs, ser = _task(t)
+
+    def collect(results):
+        nonlocal records
+        for done, (key, recs, ser) in enumerate(results, start=1):
             records += recs
             if key[0] == 0 and key[1] == 0:
                 series[key[2]] = ser
-            done += 1
             if progress:
                 progress(done, len(tasks))
+    if jobs > 1:
+        ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
+        with ctx.Pool(jobs) as pool:
+            collect(pool.imap_unordered(_task, tasks))
+    else:
+        collect(map(_task, tasks))
     records.sort(key=lambda r: (r["configuration"], r["path"], r["init"], METRICS.index(r["metric"])))
     return records, series
 
