@@ -81,6 +81,7 @@ class SolverWorker:
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="cg-solver", daemon=True)
         self.ready = threading.Event()
+        self.cpu_s = 0.0   # CPU time spent in solves (this thread)
 
     def start(self) -> None:
         self._thread.start()
@@ -134,6 +135,7 @@ class SolverWorker:
                     return
                 job = self._job
                 self._job = None
+            cpu0 = time.thread_time()
             try:
                 res: PlanResult | Exception = self.planner.solve(
                     job.t0_s, job.horizon_s, job.own_pose0, job.own_prior_info_z,
@@ -141,6 +143,7 @@ class SolverWorker:
             except Exception as exc:  # a solver bug must not kill the daemon
                 log.exception("solve raised")
                 res = exc
+            self.cpu_s += time.thread_time() - cpu0
             with self._cond:
                 self._result = (job, res, self.clock.now_s())
                 self._busy = False
@@ -247,11 +250,13 @@ class Daemon:
         self._plan_seen: dict[int, tuple[int, float]] = {}   # neighbour -> (seq, first seen)
         self.plan_publications: list[tuple[int, float]] = []  # (seq, t) of own plans
         self.plan_uses: list[tuple[int, int, float, float]] = []  # (nbr, seq, seen, used)
+        self._plan_used: dict[int, int] = {}
         self._own_hist: collections.deque = collections.deque(maxlen=64)    # (t, u own)
         self._twist_hist: collections.deque = collections.deque(maxlen=64)  # (t, u leader)
         self._last_twist_t = -math.inf
         self._state_hist: dict[int, collections.deque] = {}
         self._rng = np.random.default_rng(config.planner.seed + vehicle_id)
+        self.loop_cpu_s = 0.0   # CPU time of the control loop's ticks
         self._lock = threading.Lock()
         self._started = False
         on_message = getattr(bus, "on_message", None)
@@ -275,6 +280,7 @@ class Daemon:
         try:
             while not stop.is_set():
                 t_begin = time.perf_counter()
+                cpu_begin = time.thread_time()
                 try:
                     self.tick()
                 except Exception:  # the loop must survive a bug in one step; counted
@@ -282,6 +288,7 @@ class Daemon:
                     self.count("tick.errors")
                 self._counters["tick.count"] += 1
                 spent = time.perf_counter() - t_begin
+                self.loop_cpu_s += time.thread_time() - cpu_begin
                 if spent > ts:
                     self._counters["tick.overruns"] += 1
                 next_t += ts
@@ -327,6 +334,8 @@ class Daemon:
             bus = self.bus.counters()
         except Exception:
             bus = {}
+        own["cpu.loop_ms"] = int(1e3 * self.loop_cpu_s)
+        own["cpu.solver_ms"] = int(1e3 * self.worker.cpu_s)
         return {**bus, **own}
 
     def _on_plan_received(self, msg) -> None:
@@ -580,7 +589,9 @@ class Daemon:
                     spline = None
                 else:
                     seen = self._plan_seen.get(j)
-                    if seen is not None and seen[0] == plan_msg.seq:
+                    if seen is not None and seen[0] == plan_msg.seq and \
+                            self._plan_used.get(j) != plan_msg.seq:   # first use only
+                        self._plan_used[j] = plan_msg.seq
                         self.plan_uses.append((j, plan_msg.seq, seen[1], now))
                         del self.plan_uses[:-1000]
             if j == sw.leader_id:
