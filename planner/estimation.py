@@ -30,9 +30,14 @@ Conventions (``docs/estimation.md`` has the long form):
 Consistency.  A plain EKF started from the paper's ``P0`` (0.63 m, 0.55 rad standard
 deviations) is over-confident (the Jacobians are taken far from the truth while ``P`` is
 still large).  The filters here use (i) an iterated (Gauss-Newton) update of all the ranges of
-one step at once, and (ii) an inflation of the range variance that starts at
-``initial_inflation`` and decays linearly to 1 over ``inflation_time_s``.  The measured NEES
-is in ``docs/estimation.md`` and pinned by ``tests/unit/test_estimation.py``.
+one step at once; (ii) batch MAP re-solves of the whole history at ``batch_times_s`` after the
+start (:func:`batch_map`), after which the covariance is recursed along the MAP trajectory;
+(iii) after the last of them, first-estimate Jacobians (F and H along the open-loop
+propagation of the last MAP state), so that directions the motion leaves unobservable stay
+unobservable.  The decentralized filter fuses the ranges to other followers by covariance
+intersection (:func:`ci_weight`, ``neighbor_fusion="ci"``); the lead's plain "consider"
+scheme (``neighbor_fusion="consider"``) is kept and measured over-confident.  The measured
+NEES is in ``docs/estimation.md`` and pinned by ``tests/unit/test_estimation.py``.
 
 Robustness.  Every measurement gets an :class:`UpdateStatus`; rejected ones leave the filter
 unchanged and are counted.  Non-finite, negative and beyond-``Du`` ranges are rejected;
@@ -47,7 +52,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
@@ -104,7 +109,8 @@ class EstimationConfig:
         ``None`` disables gating.
     n_iterations : Gauss-Newton iterations of the iterated update (1 = plain EKF update).
     initial_inflation : factor on r at the filter's start time, decaying linearly to 1 over
-        ``inflation_time_s`` (1.0 disables it).
+        ``inflation_time_s`` (default 1.0 = off: with the batch solves it changed nothing
+        measurable).
     inflation_time_s : duration of the inflation, s.
     q_vel_m2_s : intensity of the relative-velocity process noise per position axis, m^2/s.
     q_yaw_rad2_s : intensity of the relative yaw-rate process noise, rad^2/s.
@@ -121,6 +127,14 @@ class EstimationConfig:
         from the MAP trajectory's end with the covariance recursed along that trajectory; the
         history is dropped after the last one.  ``()`` disables it (plain iterated EKF).
     batch_max_iterations : Levenberg-Marquardt iterations of one batch solve.
+    neighbor_fusion : decentralized filter only: ``"ci"`` (default) fuses the ranges to other
+        followers by covariance intersection with the prior; ``"consider"`` is the plain
+        update with the considered neighbour covariance (over-confident, see the docs).
+    first_estimate_jacobians : after the last batch solve, evaluate F and H along the
+        open-loop propagation of the last MAP state (one update iteration), not at the moving
+        estimate; keeps unobservable directions unobservable.
+    fej_reset_m, fej_reset_rad : the linearization point moves to the estimate when they
+        differ by more than these (any follower, position in m / yaw in rad).
     """
 
     ts_s: float = 0.05
