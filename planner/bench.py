@@ -383,9 +383,10 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
         if with_baseline:
             nb_rep = min(baseline_repeats, repeats)
             base = []
-            for sc, guess, (ours, w_ours, _) in list(zip(scenarios, guesses, cold_rand))[:nb_rep]:
+            for sc, guess, (ours, w_ours, c_ours) in list(zip(scenarios, guesses, cold_rand))[:nb_rep]:
                 out, w, c = _timed(slsqp_baseline, sc, guess)
                 base.append({**out, "wall_s": w, "cpu_s": c, "ours_wall_s": w_ours,
+                             "ours_cpu_s": c_ours,
                              "ours_objective": ours.objective, "ours_status": ours.status.value,
                              "ours_iterations": ours.iterations,
                              "ours_violation_m": constraint_violation(sc, ours.plan)})
@@ -397,6 +398,8 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                 "ours_wall": _stats(ow),
                 "speed_ratio_median": float(np.median(bw) / np.median(ow)),
                 "speed_ratio_per_run_median": float(np.median(np.asarray(bw) / np.asarray(ow))),
+                "speed_ratio_cpu_median": float(np.median([b["cpu_s"] for b in base])
+                                                / np.median([b["ours_cpu_s"] for b in base])),
                 "baseline_objective_median": float(np.median([b["objective"] for b in base])),
                 "ours_objective_median": float(np.nanmedian([b["ours_objective"] for b in base])),
                 "objective_ratio_per_run_median": float(np.nanmedian(
@@ -416,17 +419,19 @@ def _own_positions(sc: Scenario, ctrl_flat: np.ndarray) -> np.ndarray:
     return predict_poses(sc.poses[sc.me], plan, sc.t0_s, sc.horizon_s, sc.cfg.n_steps)[:, :3]
 
 
-def _constraint_values(sc: Scenario, ctrl_flat: np.ndarray, nbr_pos: list, tree: list) -> np.ndarray:
-    """Same rows as the planner's: d - (yl + L h / 4) >= 0 at every sample and neighbour,
-    keep_within - d >= 0 on tree edges."""
+def _constraint_values(sc: Scenario, ctrl_flat: np.ndarray, nbr_pos: list, tree: list,
+                       clear: list | None = None) -> np.ndarray:
+    """Same rows as the planner's: d - (yl + clearance + L h / 4) >= 0 at every sample after
+    the present (sample 0, which no decision changes, is left out as in the planner) and
+    neighbour, keep_within - d >= 0 on tree edges."""
     cfg = sc.cfg
-    own = _own_positions(sc, ctrl_flat)
+    own = _own_positions(sc, ctrl_flat)[1:]
     h = sc.horizon_s / cfg.n_steps
     required = cfg.collision_m + cfg.max_closing_speed_m_s * h / 4.0
     rows = []
-    for pos, is_tree in zip(nbr_pos, tree):
-        d = np.linalg.norm(own - pos, axis=1)
-        rows.append(d - required)
+    for k, (pos, is_tree) in enumerate(zip(nbr_pos, tree)):
+        d = np.linalg.norm(own - pos[1:], axis=1)
+        rows.append(d - required - (clear[k] if clear else 0.0))
         if is_tree:
             rows.append(cfg.keep_within_m - d)
     return np.concatenate(rows)
@@ -439,7 +444,8 @@ def constraint_violation(sc: Scenario, plan: InputSpline | None) -> float:
     nbrs = sc.neighbours()
     pos = [predict_poses(nb.pose0, nb.plan, sc.t0_s, sc.horizon_s, sc.cfg.n_steps)[:, :3]
            for nb in nbrs]
-    g = _constraint_values(sc, plan.control_points.ravel(), pos, [nb.tree_edge for nb in nbrs])
+    g = _constraint_values(sc, plan.control_points.ravel(), pos, [nb.tree_edge for nb in nbrs],
+                           [float(getattr(nb, "clearance_m", 0.0)) for nb in nbrs])
     return float(max(0.0, -g.min()))
 
 
@@ -465,6 +471,7 @@ def slsqp_baseline(sc: Scenario, guess: InputSpline, max_iter: int = 200) -> dic
     nbr_pos = [predict_poses(nb.pose0, nb.plan, sc.t0_s, sc.horizon_s, cfg.n_steps)[:, :3]
                for nb in nbrs]
     tree = [nb.tree_edge for nb in nbrs]
+    clear = [float(getattr(nb, "clearance_m", 0.0)) for nb in nbrs]
     counter = {"f": 0, "g": 0, "f_s": 0.0, "g_s": 0.0}
 
     def objective(c):
@@ -477,7 +484,7 @@ def slsqp_baseline(sc: Scenario, guess: InputSpline, max_iter: int = 200) -> dic
     def cons(c):
         counter["g"] += 1
         t = time.perf_counter()
-        out = _constraint_values(sc, c, nbr_pos, tree)
+        out = _constraint_values(sc, c, nbr_pos, tree, clear)
         counter["g_s"] += time.perf_counter() - t
         return out
 
@@ -612,13 +619,14 @@ def markdown(report: dict) -> str:
         out += ["## Baseline: scipy SLSQP, finite differences, single shooting (same problem, "
                 "same random initial guesses)", "",
                 "| neighbours | SLSQP median ms | SLSQP p90 ms | ours (cold) median ms | "
-                "speed ratio | SLSQP metric (median) | ours metric (median) | ours / SLSQP metric "
+                "speed ratio (wall / CPU) | SLSQP metric (median) | ours metric (median) | ours / SLSQP metric "
                 "| SLSQP success | SLSQP f evals | SLSQP time in f / constraints | runs |",
                 "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
         for r in report["baseline"]:
             out.append(f"| {r['neighbours']} | {_ms(r['baseline_wall']['median_s'])} | "
                        f"{_ms(r['baseline_wall']['p90_s'])} | {_ms(r['ours_wall']['median_s'])} | "
-                       f"{r['speed_ratio_median']:.1f}x | {r['baseline_objective_median']:.4g} | "
+                       f"{r['speed_ratio_median']:.1f}x / {r['speed_ratio_cpu_median']:.1f}x | "
+                       f"{r['baseline_objective_median']:.4g} | "
                        f"{r['ours_objective_median']:.4g} | {r['objective_ratio_per_run_median']:.3g} | "
                        f"{r['baseline_success']}/{len(r['runs'])} | {r['baseline_nfev_median']:.0f} | "
                        f"{100 * r['baseline_objective_time_share']:.0f}% / "
