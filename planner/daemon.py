@@ -244,6 +244,7 @@ class Daemon:
         self._health = Health.NONE
         self._neighbours: tuple[int, ...] = ()
         self._next_status_s = -math.inf
+        self._last_status_t = -math.inf
         self._last_now: float | None = None
         self._mission_start_s: float | None = None
         self._last_cmd = np.zeros(4)
@@ -314,7 +315,8 @@ class Daemon:
             log.exception("stopping the stream failed")
         self._mode = Mode.STOPPED
         try:
-            self.bus.publish_status(self._status_message(self.clock.now_s()))
+            self.bus.publish_status(self._status_message(
+                max(self.clock.now_s(), self._last_status_t + 1e-6)))
         except Exception:
             log.exception("publishing the final status failed")
         if self._started:
@@ -377,8 +379,9 @@ class Daemon:
             self._submit_solve(now, nbr_states, neighbours)
         self._command(now, tel, bool(neighbours))
         self._health = self._compute_health(now, tel, bool(neighbours), clock_ok)
-        if now >= self._next_status_s:
+        if now >= self._next_status_s and now > self._last_status_t:
             self._next_status_s = now + self.config.daemon.status_period_s
+            self._last_status_t = now
             self._publish(self.bus.publish_status, self._status_message(now))
         return self.snapshot()
 
@@ -678,7 +681,10 @@ class Daemon:
     def _command(self, now: float, tel: VehicleTelemetry, have_neighbours: bool) -> None:
         sf = self.config.safety
         if not tel.link_alive:
-            self._mode = Mode.INIT   # waiting for the vehicle: no command is sent
+            # waiting for the vehicle (init), or lost it (fault): no command is sent, so a
+            # running stream brakes and stops on its own (flight.link.SetpointStreamer) and
+            # is not restarted: the autopilot's failsafe has the vehicle
+            self._mode = Mode.FAULT if self._stream_started else Mode.INIT
             return
         if self._stream_stopped_by_us:
             self._mode = Mode.HOLDING   # latched: the autopilot's failsafe has the vehicle

@@ -38,6 +38,7 @@ class Rig:
         host, port = vehicle.address
         link = VehicleLink(LinkConfig(connection=f"udpout:{host}:{port}",
                                       target_system=vehicle.system_id, heartbeat_hz=10.0,
+                                      link_timeout_s=1.0,
                                       ack_timeout_s=0.2), clock=self.clock.now_s).connect()
         self.stack.callback(link.close)
         streamer = SetpointStreamer(link, StreamerConfig(rate_hz=config.daemon.setpoint_rate_hz))

@@ -241,3 +241,24 @@ def test_stale_neighbour_plans_are_ignored_and_counted(rig):
         lambda: 2 in observer.latest_statuses()
         and observer.latest_statuses()[2].counters.get("plan.rejected.wrong_sender", 0) >= 1,
         WAIT_S)
+
+
+# ---------------------------------------------------------------- flight link lost
+def test_lost_flight_link_stops_commanding_stream_brakes_and_stops(rig):
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    observer = rig.bus("lost")
+    d = rig.daemon(2, config(), veh, "lost")
+    assert veh.wait_for(lambda v: len(v.setpoints) > 10, WAIT_S)
+    veh.paused.set()                   # the vehicle goes silent (link lost for the daemon)
+    assert wait(lambda: d.mode is Mode.FAULT, 10.0)
+    assert wait(lambda: d.link.telemetry().stream == "stopped_stale", 10.0)
+    n = len(veh.setpoints)
+    time.sleep(0.5)
+    assert len(veh.setpoints) == n     # nothing is sent any more: the autopilot's failsafe
+    assert all(np.all(setpoint_frd(s) == 0) for s in veh.setpoints[-5:])
+    assert observer.wait_until(lambda: 2 in observer.latest_statuses()
+                               and observer.latest_statuses()[2].mode is Mode.FAULT, WAIT_S)
+    assert not observer.latest_statuses()[2].health & Health.VEHICLE_LINK
+    veh.paused.clear()                 # back: the stream is not restarted on its own
+    time.sleep(1.0)
+    assert len(veh.setpoints) == n
