@@ -6,7 +6,7 @@ import sys
 
 from flight.cli import dispatch
 
-_SUBCOMMANDS = ("sim.experiment", "sim.vehicles")
+_SUBCOMMANDS = ("sim.experiment", "sim.vehicles", "sim.runner", "sim.bench_physics")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -85,15 +85,14 @@ class DaemonProgress:
     Register :meth:`on_message` with an observer bus (kinds STATE and TWIST).  A follower's
     State is stamped with its EKF time, ``now - lag_s``; the leader's twist with the time of
     the telemetry it came from (at most one telemetry period before ``now``): both are
-    published on every tick, so ``stamp + lag`` is a lower bound of the daemon's clock.
+    published on every tick, so ``stamp + lag`` tells the daemon's clock (daemon time: what
+    the Clock messages carry).
     """
 
-    def __init__(self, vehicle_ids: Iterable[int], leader_id: int, lag_s: float,
-                 time_offset_s: float = 0.0) -> None:
+    def __init__(self, vehicle_ids: Iterable[int], leader_id: int, lag_s: float) -> None:
         self.vehicle_ids = tuple(vehicle_ids)
         self.leader_id = int(leader_id)
         self.lag_s = float(lag_s)
-        self.time_offset_s = float(time_offset_s)
         self._t: dict[int, float] = {}
         self._cond = threading.Condition()
         self.stalls = 0
@@ -105,7 +104,6 @@ class DaemonProgress:
             t = msg.t_s + self.lag_s
         else:
             return
-        t -= self.time_offset_s
         with self._cond:
             if t > self._t.get(msg.vehicle_id, -math.inf):
                 self._t[msg.vehicle_id] = t
@@ -121,19 +119,15 @@ class DaemonProgress:
     def _behind(self, t_s: float) -> list[int]:
         out = []
         for v in self.vehicle_ids:
-            t = self._t.get(v)
             if v == self.leader_id:
-                # the leader's twist is stamped with telemetry time, which only moves once
-                # its vehicle link is alive: gate on it from then on
-                if t is None or t < self.warm_s:
-                    continue
-            elif t is None:
-                t = 0.0   # a follower that has not published yet sits at the start
+                # the leader's twist is stamped with its telemetry time, which stops while
+                # the telemetry is stale (it stalls the gate for no fault of the daemon):
+                # the leader is not gated (docs/sitl.md)
+                continue
+            t = self._t.get(v, 0.0)   # a follower that has not published yet: at the start
             if t < t_s - 1e-9:
                 out.append(v)
         return out
-
-    warm_s = 0.5
 
     def behind(self, t_s: float) -> list[int]:
         """Daemons known not to have reached ``t_s`` yet."""

@@ -1,0 +1,886 @@
+"""`cg-sim run`: a SITL run of the whole swarm, recorded.
+
+One process (this one) owns the MuJoCo world, the PX4-like autopilots, the ranging radio
+and the simulation clock; every vehicle's planner daemon is a separate ``cg-planner run``
+process talking MAVLink over UDP loopback and Zenoh over TCP loopback, exactly as on
+hardware.  ``docs/sitl.md`` has the picture; the phases:
+
+1. world + fleet start; one MAVLink tap per vehicle (a two-client UDP router that records
+   both directions into ``vehicle<id>.tlog``); the daemons are spawned (their start-up
+   overlaps the take-off);
+2. take-off: the runner, as a ground station (system id 255) through the tap, arms every
+   vehicle and sends NAV_TAKEOFF; the daemons' side of the taps is closed meanwhile;
+3. hand-over: once every vehicle hovers and every daemon is alive on Zenoh, the taps open
+   to the daemons, the clock and the radio start (daemon time 0 = hand-over); each daemon
+   engages (stream, OFFBOARD, arm) and flies its plans for ``duration_s``;
+4. the daemons are stopped (SIGINT: zero velocity, stream stopped), the ground station
+   lands every vehicle and waits for the auto-disarm;
+5. metrics (the experiment's table), plots, JSON.
+
+Lockstep (default): daemons run ``--clock sim`` and the simulator keeps at most
+``max_lead_s`` ahead of the slowest daemon (:class:`sim.clock.DaemonProgress`).  Real time
+(``--realtime``): daemons on wall clocks, the simulation paced to the wall clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from flight import frames
+from flight.link import FlightError, LinkConfig, VehicleLink
+from flight.protocol import mavlink2
+from flight.tlog import TlogWriter
+from planner.model import leader_frame_state, rigidity_eigenvalue, rot_z, wrap_angle
+from planner.peers import Kind, PeerBus, Plan, State, Status, zenoh_config
+from sim.autopilot import AutopilotConfig, FlightMode, LandedState
+from sim.clock import ClockPublisher, DaemonProgress, Pacer
+from sim.experiment import P0_DIAG, initial_configurations, markdown_table, summarize
+from sim.radio import RadioDriver
+from sim.radio_model import RadioConfig, RangingRadioModel
+from sim.vehicles import FleetConfig, SitlFleet
+from sim.world import ground_poses
+
+__all__ = ["RunConfig", "RunError", "RunResult", "SitlRun", "run", "register"]
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parents[1]
+_GCS_SYSTEM_ID = 255
+_GCS_COMPONENT_ID = 190          # MAV_COMP_ID_MISSIONPLANNER
+
+
+class RunError(RuntimeError):
+    """A run could not complete (a daemon died, a vehicle would not take off, ...)."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One SITL run.  Defaults: the paper's 3-robot scenario (configuration 0 of the
+    experiment), 15 s, SAME, the paper's idealised radio."""
+
+    n_robots: int = 3
+    duration_s: float = 15.0
+    metric: str = "same"
+    seed: int = 0
+    realtime: bool = False
+    out_dir: str = "out/sitl"
+    configuration: int = 0           # initial configuration of sim.experiment
+    takeoff_alt_m: float = 3.0       # hover height before the hand-over
+    max_lead_s: float = 0.1          # lockstep: simulator ahead of the slowest daemon at most
+    speed: float = 1.0               # lockstep: and at most this x real time (the solvers
+                                     # run on wall time: a solve costs speed x its wall time)
+    clock_period_s: float = 0.05     # = the daemons' EKF period Ts
+    stall_timeout_s: float = 10.0    # lockstep: a daemon silent this long (wall) is an error
+    startup_timeout_s: float = 120.0  # wall time for every daemon to appear on Zenoh
+    radio: RadioConfig = field(default_factory=RadioConfig)
+    replan_period_s: float = 1.0
+    max_solve_s: float = 2.0          # IPOPT wall cap (the paper-rate 0.5 s times out on a
+                                     # loaded 2-core machine with 3 daemons and the simulator)
+    solve_deadline_s: float = 3.0    # sim time: a solve takes speed x its wall time
+    plan_max_age_s: float = 5.0
+    daemon_log_level: str = "WARNING"
+    swarm: str | None = None         # default: sitl<pid>
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_robots, int) or not 2 <= self.n_robots <= 8:
+            raise ValueError(f"robots: need an integer in [2, 8], got {self.n_robots!r}")
+        if not (math.isfinite(self.duration_s) and 1.0 <= self.duration_s <= 600.0):
+            raise ValueError(f"duration: need 1 to 600 s, got {self.duration_s!r}")
+        if self.metric not in ("same", "trace"):
+            raise ValueError(f"metric: the daemon plans with same or trace, got {self.metric!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed: need a non-negative integer, got {self.seed!r}")
+        if not 0 <= self.configuration < 4:
+            raise ValueError(f"configuration: need 0..3, got {self.configuration!r}")
+        for name in ("takeoff_alt_m", "max_lead_s", "speed", "clock_period_s", "stall_timeout_s",
+                     "startup_timeout_s", "replan_period_s", "max_solve_s", "solve_deadline_s", "plan_max_age_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: need a positive number, got {v!r}")
+        if self.takeoff_alt_m < 1.5:
+            raise ValueError("takeoff_alt_m: at least 1.5 m")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What a run measured (times in simulation seconds from the hand-over)."""
+
+    record: dict                      # the experiment's record keys + run figures
+    summary: dict
+    table: str
+    files: tuple[str, ...]
+    initial_rmse: float
+    final_rmse: float
+    wall_s: float
+    sim_s: float
+
+
+# ------------------------------------------------------------------------------ taps
+class MavlinkTap:
+    """A UDP router between one autopilot and two clients (ground station, daemon).
+
+    The autopilot sees one partner (``ap_sock``); each client sends to its own port of the
+    tap, and gets every autopilot packet while it is enabled.  Every packet crossing is
+    written to the .tlog (time stamps: ``epoch0 + sim time``); the daemon's velocity
+    setpoints are decoded on the way (``setpoints``: sim time, vx, vy, vz FLU, yaw rate).
+    Polled by the simulation loop (non-blocking), so forwarding happens in simulation order.
+    """
+
+    CLIENTS = ("gcs", "daemon")
+
+    def __init__(self, vehicle_id: int, ap_address: tuple[str, int], ap_sock: socket.socket,
+                 tlog_path: Path, epoch0: float) -> None:
+        self.vehicle_id = vehicle_id
+        self.ap_address = ap_address
+        self.ap_sock = ap_sock
+        self.socks: dict[str, socket.socket] = {}
+        self.peer: dict[str, tuple[str, int] | None] = {c: None for c in self.CLIENTS}
+        self.enabled = {"gcs": True, "daemon": False}
+        for c in self.CLIENTS:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            s.setblocking(False)
+            self.socks[c] = s
+        self.tlog = TlogWriter(tlog_path).open()
+        self.epoch0 = epoch0
+        self._parser = mavlink2.MAVLink(None)
+        self._parser.robust_parsing = True
+        self.setpoints: list[tuple[float, float, float, float, float]] = []
+        self.packets = {"to_vehicle": 0, "from_vehicle": 0, "dropped": 0}
+
+    def port(self, client: str) -> int:
+        return self.socks[client].getsockname()[1]
+
+    def poll(self, sim_time_s: float) -> None:
+        stamp = self.epoch0 + sim_time_s
+        for c, s in self.socks.items():
+            while True:
+                try:
+                    data, addr = s.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break
+                if not self.enabled[c]:
+                    self.packets["dropped"] += 1
+                    continue
+                self.peer[c] = addr
+                try:
+                    self.ap_sock.sendto(data, self.ap_address)
+                except OSError:
+                    continue
+                self.packets["to_vehicle"] += 1
+                self.tlog.write(data, stamp)
+                if c == "daemon":
+                    self._decode_setpoints(data, sim_time_s)
+        while True:
+            try:
+                data, _ = self.ap_sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError, OSError):
+                break
+            self.packets["from_vehicle"] += 1
+            self.tlog.write(data, stamp)
+            for c, s in self.socks.items():
+                addr = self.peer[c]
+                if self.enabled[c] and addr is not None:
+                    try:
+                        s.sendto(data, addr)
+                    except OSError:
+                        pass
+
+    def _decode_setpoints(self, data: bytes, t: float) -> None:
+        try:
+            msgs = self._parser.parse_buffer(data) or []
+        except Exception:   # noqa: BLE001 - recording must never break forwarding
+            return
+        for m in msgs:
+            if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and m.coordinate_frame == 8:
+                v = frames.frd_to_flu([m.vx, m.vy, m.vz])
+                w = float(frames.yaw_rate_frd_to_flu(m.yaw_rate))
+                self.setpoints.append((t, float(v[0]), float(v[1]), float(v[2]), w))
+
+    def close(self) -> None:
+        for s in self.socks.values():
+            s.close()
+        self.ap_sock.close()
+        self.tlog.close()
+
+
+def _consecutive_udp_sockets(n: int) -> tuple[int, list[socket.socket]]:
+    """Bind n UDP sockets on consecutive loopback ports (the autopilots send to base + k)."""
+    rng = np.random.default_rng()
+    for _ in range(200):
+        base = int(rng.integers(30000, 60000 - n))
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+                s.setblocking(False)
+            return base, socks
+        except OSError:
+            for s in socks:
+                s.close()
+    raise RunError("could not find free consecutive UDP ports for the MAVLink taps")
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ------------------------------------------------------------------------------ daemons
+@dataclass
+class DaemonProcess:
+    vehicle_id: int
+    proc: subprocess.Popen
+    log_path: Path
+    stats_path: Path
+
+    def tail(self, n: int = 12) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return "\n".join("    " + line for line in lines[-n:]) or "    (empty log)"
+
+
+def _swarm_toml(cfg: RunConfig, x0: dict[int, np.ndarray]) -> str:
+    ids = list(range(1, cfg.n_robots + 1))
+    lines = ["# written by cg-sim run", "[swarm]", f"vehicle_ids = {ids}", "leader_id = 1", "",
+             "[estimation]", f"ts_s = {cfg.clock_period_s}",
+             f"range_var_m2 = {cfg.radio.noise_variance_m2}", "",
+             "[planner]", f'objective = "{cfg.metric}"', 'horizon_mode = "fixed_tf"',
+             f"horizon_s = {cfg.duration_s}", f"replan_period_s = {cfg.replan_period_s}",
+             f"max_solve_s = {cfg.max_solve_s}", f"solve_deadline_s = {cfg.solve_deadline_s}",
+             f"d_up_m = {cfg.radio.max_range_m}" if cfg.radio.max_range_m > 5.0 else "",
+             f"seed = {cfg.seed}", "",
+             "[safety]", "auto_engage = true", f"plan_max_age_s = {cfg.plan_max_age_s}", ""]
+    for vid, x in x0.items():
+        lines += [f"[vehicles.{vid}]", f"x0 = [{', '.join(f'{v:.6f}' for v in x)}]", ""]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ the run
+class SitlRun:
+    """One run (see the module docstring).  ``run()`` returns a :class:`RunResult`;
+    everything it started is stopped on return, on an exception and on Ctrl-C."""
+
+    def __init__(self, config: RunConfig, progress=None) -> None:
+        self.cfg = config
+        self.progress = progress
+        self.ids = tuple(range(1, config.n_robots + 1))
+        self.swarm = config.swarm or f"sitl{os.getpid()}"
+        self.out = Path(config.out_dir)
+        self.fleet: SitlFleet | None = None
+        self.taps: list[MavlinkTap] = []
+        self.daemons: list[DaemonProcess] = []
+        self.bus: PeerBus | None = None
+        self.gcs: list[VehicleLink] = []
+        self._lock = threading.Lock()
+        self.states: list[tuple[float, int, float, np.ndarray, np.ndarray]] = []
+        self.plans: list[dict] = []
+        self.statuses: dict[int, Status] = {}
+        self.solve_times: list[float] = []
+        self.truth_t: list[float] = []
+        self.truth_q: list[np.ndarray] = []
+        self.offset_s = 0.0                   # daemon time = sim time + offset
+        self.t_handover: float | None = None
+        self.phase = "start"
+        self._mission_error: BaseException | None = None
+        self._last_progress = 0.0
+        self._daemons_stopped = False
+
+    # -------------------------------------------------------------- messages
+    def _on_message(self, msg) -> None:
+        with self._lock:
+            if isinstance(msg, State):
+                self.states.append((msg.t_s - self.offset_s, msg.vehicle_id, msg.t_s,
+                                    np.array(msg.x_hat), np.array(msg.P)))
+            elif isinstance(msg, Plan):
+                self.plans.append({"vehicle_id": msg.vehicle_id, "seq": msg.seq,
+                                   "t_start_s": msg.t_start_s - self.offset_s,
+                                   "duration_s": msg.duration_s, "degree": msg.degree,
+                                   "control_points": np.asarray(msg.control_points).tolist()})
+            elif isinstance(msg, Status):
+                prev = self.statuses.get(msg.vehicle_id)
+                if msg.last_solve_duration_s > 0 and (
+                        prev is None or prev.last_solve_duration_s != msg.last_solve_duration_s):
+                    self.solve_times.append(msg.last_solve_duration_s)
+                self.statuses[msg.vehicle_id] = msg
+
+    # -------------------------------------------------------------- helpers
+    def _check_daemons(self) -> None:
+        if self._daemons_stopped:
+            return
+        for d in self.daemons:
+            rc = d.proc.poll()
+            if rc is not None:
+                raise RunError(f"planner daemon {d.vehicle_id} exited with status {rc} during "
+                               f"{self.phase}; last lines of {d.log_path}:\n{d.tail()}")
+
+    def _show(self, t: float, force: bool = False) -> None:
+        if self.progress is None:
+            return
+        now = time.monotonic()
+        if not force and now - self._last_progress < 0.25:
+            return
+        self._last_progress = now
+        self.progress(self.phase, t, self)
+
+    def _step(self, n: int = 1) -> None:
+        fleet = self.fleet
+        for _ in range(n):
+            t = fleet.world.time_s
+            for tap in self.taps:
+                tap.poll(t)
+            fleet.step()
+            if len(self.truth_t) == 0 or fleet.world.time_s >= self.truth_t[-1] + 0.01 - 1e-9:
+                self.truth_t.append(fleet.world.time_s)
+                self.truth_q.append(fleet.world.poses())
+
+    def _step_until(self, cond, timeout_sim_s: float, pacer: Pacer | None, what: str) -> None:
+        t_end = self.fleet.world.time_s + timeout_sim_s
+        k = 0
+        while not cond():
+            if self.fleet.world.time_s > t_end:
+                raise RunError(f"{what}: not done after {timeout_sim_s:.0f} s of simulation")
+            if self._mission_error is not None:
+                raise RunError(f"{what}: {self._mission_error}")
+            self._step(5)
+            k += 1
+            if pacer is not None:
+                pacer.wait(self.fleet.world.time_s)
+            if k % 20 == 0:
+                self._check_daemons()
+                self._show(self.fleet.world.time_s)
+
+    def _gcs_thread(self, action: str) -> threading.Thread:
+        """Connect a ground-station link to every vehicle (through its tap) and take off or
+        land; errors end up in ``_mission_error``."""
+        cfg = self.cfg
+
+        def sim_clock() -> float:
+            return self.fleet.world.time_s
+
+        def work():
+            try:
+                links = []
+                for tap in self.taps:
+                    link = VehicleLink(LinkConfig(
+                        connection=f"udpout:127.0.0.1:{tap.port('gcs')}",
+                        target_system=tap.vehicle_id, source_system=_GCS_SYSTEM_ID,
+                        source_component=_GCS_COMPONENT_ID, ack_timeout_s=2.0), clock=sim_clock)
+                    link.connect()
+                    links.append(link)
+                self.gcs = links
+                for link in links:
+                    link.wait_heartbeat(20.0)
+                t0 = sim_clock()
+                while sim_clock() < t0 + 0.6:       # GLOBAL_POSITION_INT (5 Hz) -> home AMSL
+                    time.sleep(0.01)
+                for k, link in enumerate(links):
+                    if action == "takeoff":
+                        link.arm()
+                        link.takeoff(cfg.takeoff_alt_m + self.q0[k, 2])
+                    else:
+                        link.land()
+            except BaseException as exc:  # noqa: BLE001 - reported by the stepping thread
+                self._mission_error = exc
+        th = threading.Thread(target=work, name=f"gcs-{action}", daemon=True)
+        th.start()
+        return th
+
+    def _close_gcs(self) -> None:
+        for link in self.gcs:
+            try:
+                link.close()
+            except Exception:  # noqa: BLE001
+                log.exception("closing a ground-station link")
+        self.gcs = []
+
+    # -------------------------------------------------------------- run
+    def run(self) -> RunResult:
+        cfg = self.cfg
+        wall0 = time.monotonic()
+        self.out.mkdir(parents=True, exist_ok=True)
+        rng = np.random.default_rng([cfg.seed, 8])
+        q0 = initial_configurations(cfg.n_robots, cfg.configuration + 1)[cfg.configuration]
+        self.q0 = q0
+        x_true0 = leader_frame_state(q0)
+        x0 = {vid: x_true0[vid - 2] + rng.normal(size=4) * np.sqrt(P0_DIAG) for vid in self.ids[1:]}
+        self.x0 = x0
+        toml = self.out / "swarm.toml"
+        toml.write_text(_swarm_toml(cfg, x0))
+        epoch0 = time.time()
+        try:
+            self._start(q0, epoch0, toml)
+            self._takeoff()
+            self._handover(epoch0)
+            self._mission()
+            self._stop_daemons()
+            self._land()
+        finally:
+            self._shutdown()
+        wall = time.monotonic() - wall0
+        return self._results(wall)
+
+    def _start(self, q0, epoch0: float, toml: Path) -> None:
+        cfg = self.cfg
+        self.phase = "start"
+        base, ap_socks = _consecutive_udp_sockets(cfg.n_robots)
+        poses = ground_poses([[q[0], q[1], q[3]] for q in q0])
+        fleet_cfg = FleetConfig(n_vehicles=cfg.n_robots, poses=poses, local_port_base=0,
+                                remote_port_base=base, autopilot=AutopilotConfig())
+        self.fleet = SitlFleet(fleet_cfg)
+        try:
+            self.fleet.start()
+        finally:
+            for k, s in enumerate(ap_socks):
+                if self.fleet.autopilots:
+                    ap_addr = ("127.0.0.1", self.fleet.local_ports[k])
+                    self.taps.append(MavlinkTap(k + 1, ap_addr, s,
+                                                self.out / f"vehicle{k + 1}.tlog", epoch0))
+                else:
+                    s.close()
+        hub = f"tcp/127.0.0.1:{_free_tcp_port()}"
+        self.bus = PeerBus(self.swarm, None, leader_id=1,
+                           kinds=[Kind.STATE, Kind.PLAN, Kind.STATUS, Kind.TWIST])
+        lag = cfg.clock_period_s
+        self.progress_gate = DaemonProgress(self.ids, 1, lag)
+        self.bus.on_message(self._on_message, kinds=[Kind.STATE, Kind.PLAN, Kind.STATUS])
+        self.bus.on_message(self.progress_gate.on_message, kinds=DaemonProgress.kinds)
+        self.bus.open(zenoh_config(listen=[hub]))
+        env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        for k, tap in enumerate(self.taps):
+            vid = k + 1
+            logp = self.out / f"daemon{vid}.log"
+            stats = self.out / f"daemon{vid}.json"
+            cmd = [sys.executable, "-m", "planner.cli", "run", "--id", str(vid),
+                   "--swarm", self.swarm, "--config", str(toml),
+                   "--mavlink", f"udpout:127.0.0.1:{tap.port('daemon')}",
+                   "--clock", "wall" if cfg.realtime else "sim",
+                   "--stats-out", str(stats), "--log-level", cfg.daemon_log_level,
+                   "--listen", "tcp/127.0.0.1:0", "--connect", hub]
+            with open(logp, "w") as fh:
+                proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
+                                        stdin=subprocess.DEVNULL, cwd=ROOT, env=env,
+                                        start_new_session=True)
+            self.daemons.append(DaemonProcess(vid, proc, logp, stats))
+            log.info("daemon %d: pid %d, %s", vid, proc.pid, " ".join(cmd))
+
+    def _takeoff(self) -> None:
+        cfg = self.cfg
+        self.phase = "takeoff"
+        pacer = Pacer(1.0) if cfg.realtime else Pacer(8.0)
+        pacer.reset(self.fleet.world.time_s)
+        th = self._gcs_thread("takeoff")
+        aps = self.fleet.autopilots
+
+        def airborne():
+            return (not th.is_alive() and all(ap.mode == FlightMode.HOLD and ap.landed_state ==
+                                              LandedState.IN_AIR for ap in aps))
+        self._step_until(airborne, 60.0, pacer, "take-off")
+        self._close_gcs()
+        for tap in self.taps:
+            tap.enabled["gcs"] = False
+
+    def _handover(self, epoch0: float) -> None:
+        cfg = self.cfg
+        self.phase = "daemons starting"
+        pacer = Pacer(1.0)
+        pacer.reset(self.fleet.world.time_s)
+        deadline = time.monotonic() + cfg.startup_timeout_s
+        while not set(self.ids) <= self.bus.alive():
+            self._check_daemons()
+            if time.monotonic() > deadline:
+                missing = sorted(set(self.ids) - self.bus.alive())
+                raise RunError(f"daemons {missing} did not appear on Zenoh within "
+                               f"{cfg.startup_timeout_s:.0f} s")
+            if cfg.realtime:        # the world goes on in real time; lockstep waits
+                self._step(5)
+                pacer.wait(self.fleet.world.time_s)
+            else:
+                time.sleep(0.05)
+            self._show(self.fleet.world.time_s)
+        t = self.fleet.world.time_s
+        self.t_handover = t
+        # daemon time: 0 at the hand-over (lockstep), or the wall clock (real time)
+        self.offset_s = (time.time() if cfg.realtime else 0.0) - t
+        self.radio = RadioDriver(
+            RangingRadioModel(cfg.n_robots, cfg.radio, rng=np.random.default_rng([cfg.seed, 9]),
+                              line_of_sight=self.fleet.world.line_of_sight),
+            self.bus, self.ids, time_offset_s=self.offset_s)
+        self.clock = ClockPublisher(self.bus, cfg.clock_period_s, time_offset_s=self.offset_s)
+        for tap in self.taps:
+            tap.enabled["daemon"] = True
+        log.info("hand-over at %.2f s of simulation", t)
+
+    def _mission(self) -> None:
+        cfg = self.cfg
+        self.phase = "mission"
+        fleet = self.fleet
+        t_end = self.t_handover + cfg.duration_s
+        pacer = Pacer(1.0 if cfg.realtime else cfg.speed)
+        pacer.reset(fleet.world.time_s)
+        steps_per_tick = max(1, round(cfg.clock_period_s / fleet.world.timestep_s))
+        alive = lambda: all(d.proc.poll() is None for d in self.daemons)  # noqa: E731
+        while fleet.world.time_s < t_end - 1e-9:
+            t = fleet.world.time_s
+            if self.clock.due(t):
+                if not cfg.realtime:
+                    td = t + self.offset_s - cfg.max_lead_s     # in daemon time
+                    if not self.progress_gate.wait_until_at(td, cfg.stall_timeout_s, alive):
+                        self._check_daemons()
+                        behind = self.progress_gate.behind(td)
+                        raise RunError(f"daemons {behind} made no progress for "
+                                       f"{cfg.stall_timeout_s:.0f} s of wall time at "
+                                       f"t = {t - self.t_handover:.2f} s")
+                self.clock.publish(t)
+            for _ in range(steps_per_tick):
+                self._step()
+                self.radio.sample(fleet.world.time_s, fleet.world.positions_enu_m())
+            pacer.wait(fleet.world.time_s)
+            if self.clock.step % 4 == 0:
+                self._check_daemons()
+            self._show(fleet.world.time_s)
+
+    def _stop_daemons(self) -> None:
+        self.phase = "stopping daemons"
+        self._daemons_stopped = True
+        for d in self.daemons:
+            if d.proc.poll() is None:
+                d.proc.send_signal(signal.SIGINT)
+        pacer = Pacer(1.0)
+        pacer.reset(self.fleet.world.time_s)
+        deadline = time.monotonic() + 15.0
+        while any(d.proc.poll() is None for d in self.daemons) and time.monotonic() < deadline:
+            if self.clock.due(self.fleet.world.time_s):
+                self.clock.publish(self.fleet.world.time_s)
+            self._step(5)
+            pacer.wait(self.fleet.world.time_s)
+        for d in self.daemons:
+            if d.proc.poll() is None:
+                log.warning("daemon %d ignored SIGINT for 15 s: killed", d.vehicle_id)
+                _kill_group(d.proc)
+        self.exit_codes = {d.vehicle_id: d.proc.returncode for d in self.daemons}
+        for tap in self.taps:
+            tap.enabled["daemon"] = False
+            tap.enabled["gcs"] = True
+
+    def _land(self) -> None:
+        self.phase = "landing"
+        pacer = Pacer(1.0) if self.cfg.realtime else Pacer(8.0)
+        pacer.reset(self.fleet.world.time_s)
+        th = self._gcs_thread("land")
+        aps = self.fleet.autopilots
+        self._step_until(lambda: not th.is_alive() and all(not ap.armed for ap in aps), 60.0,
+                         pacer, "landing")
+        self._close_gcs()
+
+    def _shutdown(self) -> None:
+        self._close_gcs()
+        for d in self.daemons:
+            if d.proc.poll() is None:
+                try:
+                    os.killpg(d.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + 5.0
+        for d in self.daemons:
+            try:
+                d.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                _kill_group(d.proc)
+        for tap in self.taps:
+            tap.close()
+        if self.bus is not None:
+            self.bus.close()
+        if self.fleet is not None:
+            self.fleet.close()
+
+    # -------------------------------------------------------------- results
+    def _results(self, wall_s: float) -> RunResult:
+        cfg = self.cfg
+        th = self.t_handover
+        tt = np.array(self.truth_t)
+        tq = np.stack(self.truth_q)
+        followers = self.ids[1:]
+
+        def truth_at(t):
+            k = int(np.clip(np.searchsorted(tt, t), 0, tt.size - 1))
+            return leader_frame_state(tq[k])
+
+        with self._lock:
+            states = list(self.states)
+        latest: dict[int, tuple] = {}
+        # time series on a 0.1 s grid: latest state of each follower at or before t
+        grid = np.arange(th, th + cfg.duration_s + 1e-9, 0.1)
+        series_lmax, series_rmse, est_xy = [], [], {v: [] for v in followers}
+        si = 0
+        states.sort(key=lambda s: s[0])
+        for t in grid:
+            while si < len(states) and states[si][0] <= t + 1e-9:
+                latest[states[si][1]] = states[si]
+                si += 1
+            xs, ps = [], []
+            for v in followers:
+                if v in latest:
+                    xs.append(latest[v][3])
+                    ps.append(latest[v][4])
+                else:
+                    xs.append(self.x0[v])
+                    ps.append(np.diag(P0_DIAG))
+            xt = truth_at(t)
+            err = np.stack(xs) - xt
+            err[:, 3] = wrap_angle(err[:, 3])
+            series_rmse.append(float(np.sqrt(np.mean(err ** 2))))
+            series_lmax.append(max(float(np.linalg.eigvalsh(p)[-1]) for p in ps))
+            q_lead = tq[int(np.clip(np.searchsorted(tt, t), 0, tt.size - 1))][0]
+            for v, x in zip(followers, xs):
+                est_xy[v].append(q_lead[:2] + rot_z(q_lead[3])[:2, :2] @ x[:2])
+        # final: the last state of each follower, against the truth at its own time
+        final = {}
+        for s in states:
+            final[s[1]] = s
+        missing = [v for v in followers if v not in final]
+        if missing:
+            raise RunError(f"no State message from followers {missing}: their EKFs never ran "
+                           f"(see {self.out}/daemon<id>.log)")
+        errs, blocks = [], []
+        for v in followers:
+            t, _, _, x, P = final[v]
+            xt = truth_at(t)[v - 2]
+            e = x - xt
+            e[3] = float(wrap_angle(e[3]))
+            errs.append(e)
+            blocks.append(P)
+        e = np.concatenate(errs)
+        Pb = np.zeros((4 * len(blocks), 4 * len(blocks)))
+        for k, P in enumerate(blocks):
+            Pb[4 * k:4 * k + 4, 4 * k:4 * k + 4] = P
+        x_init = np.stack([self.x0[v] for v in followers])
+        e0 = x_init - truth_at(th)
+        e0[:, 3] = wrap_angle(e0[:, 3])
+        init_rmse = float(np.sqrt(np.mean(e0 ** 2)))
+        mission = (tt >= th) & (tt <= th + cfg.duration_s)
+        qm = tq[mission]
+        iu = np.triu_indices(cfg.n_robots, 1)
+        dist = np.linalg.norm(qm[:, :, None, :3] - qm[:, None, :, :3], axis=-1)[:, iu[0], iu[1]]
+        rig = np.array([rigidity_eigenvalue(q[:, :3]) for q in qm[::50]])
+        record = {
+            "metric": cfg.metric, "lambda_max_P_tf": float(np.linalg.eigvalsh(Pb)[-1]),
+            "trace_P_tf": float(np.trace(Pb)), "rmse": float(np.sqrt(np.mean(e ** 2))),
+            "nees": float(e @ np.linalg.solve(Pb, e)),
+            "min_distance_m": float(dist.min()), "min_rigidity_eigenvalue": float(rig.min()),
+            "solve_time_median_s": float(np.median(self.solve_times)) if self.solve_times else None,
+            "initial_rmse": init_rmse, "min_height_m": float(qm[:, :, 2].min()),
+            "n_plans": len(self.plans), "n_states": len(states),
+            "ranges_published": self.radio.stats.total,
+            "clock_ticks": self.clock.step, "gate_stalls": self.progress_gate.stalls,
+            "daemon_exit_codes": getattr(self, "exit_codes", {}),
+            "modes_at_end": {v: s.mode.value for v, s in self.statuses.items()},
+            "wall_s": wall_s, "sim_s": float(tt[-1]),
+            "mission_sim_s": cfg.duration_s,
+        }
+        summary = summarize([record], [cfg.metric])
+        table = markdown_table(summary, cfg.n_robots)
+        files = list(self._write(record, summary, grid - th, series_lmax, series_rmse, est_xy,
+                                 tt, tq, th))
+        return RunResult(record, summary, table, tuple(files), init_rmse, record["rmse"],
+                         wall_s, float(tt[-1]))
+
+    def _write(self, record, summary, t_rel, lmax, rmse, est_xy, tt, tq, th):
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        out = self.out
+        mission = (tt >= th) & (tt <= th + self.cfg.duration_s)
+        fig, ax = plt.subplots(figsize=(6, 5.5))
+        for k, vid in enumerate(self.ids):
+            q = tq[mission][:, k]
+            line, = ax.plot(q[:, 0], q[:, 1], lw=1.5, label=f"vehicle {vid} true")
+            ax.plot(q[0, 0], q[0, 1], "o", color=line.get_color())
+            if vid in est_xy:
+                xy = np.array(est_xy[vid])
+                ax.plot(xy[:, 0], xy[:, 1], ":", color=line.get_color(), label=f"vehicle {vid} est.")
+        ax.set_title(f"SITL run, {self.cfg.metric}: true (solid), estimated (dotted)")
+        ax.set_xlabel("x east [m]")
+        ax.set_ylabel("y north [m]")
+        ax.axis("equal")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        files = [str(out / "trajectories.png")]
+        fig.savefig(files[-1], dpi=110)
+        plt.close(fig)
+        fig, ax1 = plt.subplots(figsize=(6.5, 4))
+        ax1.plot(t_rel, lmax, label="lambda_max(P(t))")
+        ax1.plot(t_rel, rmse, label="RMSE(t)")
+        ax1.set_yscale("log")
+        ax1.set_xlabel("t since hand-over [s]")
+        ax1.legend()
+        ax1.grid(alpha=0.3)
+        fig.tight_layout()
+        files.append(str(out / "lambda_max_P.png"))
+        fig.savefig(files[-1], dpi=110)
+        plt.close(fig)
+        rec = out / "recording.npz"
+        with self._lock:
+            st = list(self.states)
+        sp = {f"setpoints_{t.vehicle_id}": np.array(t.setpoints).reshape(-1, 5) for t in self.taps}
+        np.savez_compressed(
+            rec, truth_t=tt, truth_poses=tq, t_handover=th,
+            state_t=np.array([s[0] for s in st]), state_vehicle=np.array([s[1] for s in st]),
+            state_x_hat=np.array([s[3] for s in st]).reshape(-1, 4),
+            state_P=np.array([s[4] for s in st]).reshape(-1, 4, 4), **sp)
+        files.append(str(rec))
+        (out / "plans.json").write_text(json.dumps(self.plans))
+        files.append(str(out / "plans.json"))
+        files += [str(t.tlog.path) for t in self.taps]
+        return files
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    try:
+        proc.wait(5.0)
+    except subprocess.TimeoutExpired:
+        log.error("daemon pid %d survived SIGKILL", proc.pid)
+
+
+def run(config: RunConfig, progress=None) -> RunResult:
+    return SitlRun(config, progress).run()
+
+
+# ------------------------------------------------------------------------------ CLI
+def _bar(stream):
+    start = time.monotonic()
+
+    def show(phase: str, t: float, r: SitlRun) -> None:
+        width = 30
+        if r.t_handover is not None and phase == "mission":
+            done = min(1.0, (t - r.t_handover) / r.cfg.duration_s)
+            what = f"mission {t - r.t_handover:5.1f}/{r.cfg.duration_s:.0f} s"
+        else:
+            done = 0.0 if r.t_handover is None else 1.0
+            what = f"{phase} (sim {t:5.1f} s)"
+        fill = int(width * done)
+        stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {what:32s} wall "
+                     f"{time.monotonic() - start:5.1f} s")
+        stream.flush()
+    return show
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError("must be >= 0")
+    return v
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "run", help="SITL run: MuJoCo world + one cg-planner daemon per vehicle, recorded",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robots", type=int, default=3, help="number of vehicles, 2..8 (default 3)")
+    p.add_argument("--duration", type=_positive, default=15.0,
+                   help="mission length after the hand-over, simulated s (default 15)")
+    p.add_argument("--metric", choices=("same", "trace"), default="same")
+    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--out", default="out/sitl", help="output directory (default out/sitl)")
+    p.add_argument("--realtime", action="store_true",
+                   help="daemons on wall clocks, simulation paced to real time "
+                        "(default: lockstep on the simulation clock)")
+    p.add_argument("--speed", type=_positive, default=1.0,
+                   help="lockstep: at most this x real time (default 1; the daemons' solvers "
+                        "run on wall time)")
+    p.add_argument("--json", metavar="FILE", help="write the record and summary as JSON")
+    p.add_argument("--config", type=int, default=0, choices=range(4), dest="configuration",
+                   help="initial configuration of the experiment (0..3, default 0)")
+    p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--daemon-log-level", default="WARNING")
+    p.set_defaults(func=_main)
+
+
+def _main(args) -> int:
+    level = getattr(logging, str(args.log_level).upper(), None)
+    if not isinstance(level, int):
+        raise ValueError(f"--log-level: unknown level {args.log_level!r}")
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if level > logging.INFO:   # the observer's per-message rejections are the daemons' business
+        logging.getLogger("planner.peers.bus").setLevel(logging.ERROR)
+        logging.getLogger("sim.autopilot").setLevel(logging.ERROR)   # expected failsafes at the end
+    if args.robots != 3 and args.configuration != 0:
+        raise ValueError("--config applies to 3 robots only")
+    cfg = RunConfig(n_robots=args.robots, duration_s=args.duration, metric=args.metric,
+                    seed=args.seed, realtime=args.realtime, out_dir=args.out,
+                    configuration=args.configuration, speed=args.speed,
+                    daemon_log_level=str(args.daemon_log_level).upper())
+    sys.stderr.write(f"cg-sim run: {cfg.n_robots} vehicles, {cfg.duration_s:g} s, {cfg.metric}, "
+                     f"seed {cfg.seed}, {'real time' if cfg.realtime else 'lockstep'}, "
+                     f"output in {cfg.out_dir}\n")
+    try:
+        res = run(cfg, _bar(sys.stderr))
+    except RunError as exc:
+        sys.stderr.write(f"\ncg-sim run: error: {exc}\n")
+        return 1
+    except KeyboardInterrupt:
+        sys.stderr.write("\ncg-sim run: interrupted; every daemon stopped\n")
+        return 130
+    sys.stderr.write("\n")
+    print(res.table)
+    r = res.record
+    print(f"\nRMSE {res.initial_rmse:.3f} at the hand-over -> {res.final_rmse:.3f} at the end; "
+          f"{r['n_plans']} plans, {r['ranges_published']} ranges, min height "
+          f"{r['min_height_m']:.2f} m; {res.sim_s:.1f} s simulated in {res.wall_s:.1f} s wall")
+    for f in res.files:
+        print(f"wrote {f}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"config": _jsonable(asdict(cfg)), "record": _jsonable(r),
+                       "summary": res.summary}, fh, indent=1)
+    return 0
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    return obj
