@@ -56,6 +56,7 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
+from scipy.stats import chi2
 
 from planner.model import D_UP_M, KAPPA, leader_frame_step, rot_z, wrap_angle, zoh_body_displacement
 
@@ -647,7 +648,10 @@ def batch_map(x_prior, P0, events: Sequence[_Event], *, x0_init=None, extra_star
     Jacobians at the MAP states), so the result is the linearized filter about the best
     trajectory rather than about the running estimates.
 
-    Returns (x_end, P_end, x0_map, n_iterations, n_outliers).
+    Returns (x_end, P_end, x0_map, n_iterations, n_outliers, cost, n_residuals): ``cost`` is
+    the minimized sum of squared whitened residuals (prior included), ``n_residuals`` the
+    number of scalar measurements kept; at the right minimum ``cost`` is about
+    chi-square(n_residuals + n) distributed, a far larger one flags a wrong basin.
     """
     x_prior = np.asarray(x_prior, dtype=float)
     L0inv = np.linalg.inv(np.linalg.cholesky(P0))
@@ -660,7 +664,7 @@ def batch_map(x_prior, P0, events: Sequence[_Event], *, x0_init=None, extra_star
                                         max_iterations, gate_sigma, tol)
         if best is None or cost < best[1]:
             best = (x0, cost, it, n_out, masks)
-    x0, _, total_iter, n_out, masks = best
+    x0, best_cost, total_iter, n_out, masks = best
     # covariance along the MAP trajectory
     x = x0.copy()
     P = np.asarray(P0, dtype=float).copy()
@@ -678,7 +682,8 @@ def batch_map(x_prior, P0, events: Sequence[_Event], *, x0_init=None, extra_star
         PHt = P @ H.T
         K = np.linalg.solve(H @ PHt + R, PHt.T).T
         P = joseph_update(P, K, H, R)
-    return x, P, x0, total_iter, n_out
+    n_res = int(sum(int(m.sum()) for m in masks if m is not None))
+    return x, P, x0, total_iter, n_out, best_cost, n_res
 
 
 def _first_estimate(h_fn, x_lin):
@@ -792,6 +797,10 @@ class _FilterBase:
         self._history: list[_Event] | None = [] if self._pending_batches else None
         self._x_lin: np.ndarray | None = None   # FEJ linearization point (after the batches)
         self.n_linearization_resets = 0
+        self.n_batch_restarts = 0
+        self.batch_cost: float | None = None     # last batch solve: cost and its chi-square dof
+        self.batch_dof: int | None = None
+        self.batch_suspect = False               # last batch cost above chi2 99.9 %: wrong basin?
 
     def _count(self, statuses: Sequence[UpdateStatus]) -> None:
         for s in statuses:
@@ -820,11 +829,36 @@ class _FilterBase:
         while self._pending_batches and elapsed >= self._pending_batches[0] - 0.5 * self.config.ts_s:
             self._pending_batches.pop(0)
         try:
-            x_end, P_end, x0_map, _, _ = batch_map(
+            x_end, P_end, x0_map, _, _, cost, n_res = batch_map(
                 self._x_start, self._P_start, self._history, x0_init=self._x0_map,
                 extra_starts=self._batch_starts(),
                 max_iterations=self.config.batch_max_iterations,
                 gate_sigma=self.config.gate_sigma)
+            dof = n_res + self.x.size
+            if cost > chi2.ppf(0.999, dof):
+                # wrong basin: restart from the prior shifted by +-2 sigma along each axis
+                # and with each follower's yaw turned by pi, keep the best
+                sd = np.sqrt(np.diag(self._P_start))
+                starts = []
+                for a in range(self.x.size):
+                    for sign in (2.0, -2.0):
+                        v = self._x_start.copy()
+                        v[a] += sign * sd[a]
+                        starts.append(v)
+                for k in range(3, self.x.size, KAPPA):
+                    v = self._x_start.copy()
+                    v[k] = wrap_angle(v[k] + np.pi)
+                    starts.append(v)
+                alt = batch_map(self._x_start, self._P_start, self._history, x0_init=x0_map,
+                                extra_starts=starts,
+                                max_iterations=self.config.batch_max_iterations,
+                                gate_sigma=self.config.gate_sigma)
+                self.n_batch_restarts += 1
+                if alt[5] < cost:
+                    x_end, P_end, x0_map, _, _, cost, n_res = alt
+                    dof = n_res + self.x.size
+            self.batch_cost, self.batch_dof = float(cost), int(dof)
+            self.batch_suspect = bool(cost > chi2.ppf(0.999, dof))
             good = np.all(np.isfinite(x_end)) and is_spd(P_end)
         except (np.linalg.LinAlgError, ValueError):
             good = False
