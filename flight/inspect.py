@@ -262,7 +262,7 @@ class SetpointInspector:
             veh.armed = cmd.param1 == 1.0
         elif ack.command == protocol.MAV_CMD_DO_SET_MODE:
             if veh.autopilot is Autopilot.PX4:
-                custom = (int(cmd.param2) << 16) | (int(cmd.param3) << 24)
+                custom = protocol.px4_custom_mode(cmd.param2, cmd.param3)
             elif veh.autopilot is Autopilot.ARDUPILOT:
                 custom = int(cmd.param2)
             else:
@@ -633,12 +633,7 @@ def _run_live(source: str, args, limits: InspectLimits, out) -> int:
     try:
         while True:
             data = transport.recv(0.05)
-            chunk = data
-            while data:
-                m = codec.parse_char(chunk)
-                chunk = b""
-                if m is None:
-                    break
+            for m in protocol.parse_datagram(codec, data):
                 if m.get_type() != "BAD_DATA":
                     insp.feed(time.time(), m)
             now = time.monotonic()

@@ -47,7 +47,7 @@ from typing import Generic, TypeVar
 import numpy as np
 
 from flight import frames, protocol
-from flight.protocol import Autopilot, mavlink2
+from flight.protocol import Autopilot, LandedState, mavlink2
 from flight.signing import SigningConfig, SigningStats, install_signing, load_key
 from flight.tlog import TlogWriter
 from flight.transport import Endpoint, Transport, open_transport, parse_connection_string
@@ -202,7 +202,7 @@ class LinkConfig:
         MAVLink 2 signing; None (default) sends and accepts unsigned packets.
     """
 
-    connection: str = "udpin:127.0.0.1:14540"
+    connection: str = f"udpin:127.0.0.1:{protocol.PX4_SITL_ONBOARD_PORT_BASE}"
     target_system: int = 1
     target_component: int | None = None
     source_system: int | None = None
@@ -246,7 +246,8 @@ class LinkConfig:
         if not 0 <= int(instance) <= 254:
             raise ValueError(f"PX4 SITL instance must be in 0..254, got {instance}")
         k = int(instance)
-        params = dict(connection=f"udpin:127.0.0.1:{14540 + k}", target_system=k + 1)
+        params = dict(connection=f"udpin:127.0.0.1:{protocol.PX4_SITL_ONBOARD_PORT_BASE + k}",
+                      target_system=protocol.px4_sitl_system_id(k))
         params.update(overrides)
         return cls(**params)
 
@@ -281,16 +282,6 @@ class Attitude:
     def yaw_enu_rad(self) -> float:
         """Heading in the paper's convention (from east, counter-clockwise)."""
         return float(frames.yaw_ned_to_enu(self.yaw_ned_rad))
-
-
-class LandedState(enum.Enum):
-    """EXTENDED_SYS_STATE landed_state."""
-
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
 
 
 @dataclass(frozen=True)
@@ -560,14 +551,7 @@ class VehicleLink:
                 if self._stop.is_set():
                     return
                 continue
-            if not data:
-                continue
-            chunk = data
-            while True:
-                m = mav.parse_char(chunk)
-                chunk = b""
-                if m is None:
-                    break
+            for m in protocol.parse_datagram(mav, data):
                 if m.get_type() == "BAD_DATA":
                     self._bad_packets += 1
                     continue

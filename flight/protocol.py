@@ -8,10 +8,13 @@ setpoint streamer and the inspector agree on them:
   in words (:func:`frame_name`, :func:`describe_type_mask`);
 - the portable body-velocity setpoint (:data:`FRAME_BODY_NED`, :data:`MASK_VELOCITY_YAW_RATE`);
 - autopilot flavours and their mode numbers (:class:`Autopilot`, :func:`mode_command_params`,
-  :func:`mode_name`);
-- command and result codes.
+  :func:`mode_name`), PX4's custom-mode encoding (:class:`Px4MainMode`,
+  :class:`Px4AutoSubMode`, :func:`px4_custom_mode`, :func:`decode_px4_custom_mode`);
+- command and result codes, component ids, EXTENDED_SYS_STATE's :class:`LandedState`;
+- PX4 SITL's UDP port bases and system ids (used by the link and by the simulator).
 
-The module holds no state and does no I/O.
+The module holds no state and does no I/O (:func:`parse_datagram` only advances the parser
+it is given).
 """
 
 from __future__ import annotations
@@ -33,16 +36,34 @@ __all__ = [
     "ARDUPILOT_SETPOINT_FRAMES",
     "BODY_FRAMES",
     "MASK_BITS",
+    "MASK_POSITION",
+    "MASK_VELOCITY",
+    "MASK_ACCELERATION",
+    "MASK_FORCE",
+    "MASK_YAW",
+    "MASK_YAW_RATE",
     "MASK_VELOCITY_YAW_RATE",
     "ONBOARD_COMPONENT_ID",
+    "AUTOPILOT_COMPONENT_ID",
+    "PX4_SITL_AUTOPILOT_PORT_BASE",
+    "PX4_SITL_ONBOARD_PORT_BASE",
+    "px4_sitl_system_id",
     "frame_name",
     "describe_type_mask",
     "autopilot_from_heartbeat",
     "mode_command_params",
     "mode_name",
     "PX4_MODES",
+    "Px4MainMode",
+    "Px4AutoSubMode",
+    "px4_custom_mode",
+    "decode_px4_custom_mode",
     "ARDUCOPTER_MODES",
+    "ARM_FORCE_MAGIC",
     "command_result_name",
+    "parse_datagram",
+    "LandedState",
+    "LANDED_STATE_NAMES",
 ]
 
 # --- SET_POSITION_TARGET_LOCAL_NED (#84) ---------------------------------------------------
@@ -84,11 +105,32 @@ MASK_BITS: dict[str, int] = {
     "force": 512,
     "yaw": 1024, "yaw_rate": 2048,
 }
+#: The type_mask bits of each field group (set = ignore the group).
+MASK_POSITION = MASK_BITS["x"] | MASK_BITS["y"] | MASK_BITS["z"]              # 7
+MASK_VELOCITY = MASK_BITS["vx"] | MASK_BITS["vy"] | MASK_BITS["vz"]           # 56
+MASK_ACCELERATION = MASK_BITS["afx"] | MASK_BITS["afy"] | MASK_BITS["afz"]    # 448
+MASK_FORCE = MASK_BITS["force"]                                               # 512
+MASK_YAW = MASK_BITS["yaw"]                                                   # 1024
+MASK_YAW_RATE = MASK_BITS["yaw_rate"]                                         # 2048
 #: Velocity and yaw rate used, everything else ignored: 1 + 2 + 4 + 64 + 128 + 256 + 1024.
 MASK_VELOCITY_YAW_RATE = 1479
+assert MASK_VELOCITY_YAW_RATE == MASK_POSITION | MASK_ACCELERATION | MASK_YAW
 
 #: Component id of an onboard (companion) computer, MAV_COMP_ID_ONBOARD_COMPUTER.
 ONBOARD_COMPONENT_ID = 191
+#: Component id of the (first) autopilot, MAV_COMP_ID_AUTOPILOT1.
+AUTOPILOT_COMPONENT_ID = 1
+
+# --- PX4 SITL ------------------------------------------------------------------------------
+#: PX4 SITL instance k binds its onboard/API link on UDP 14580 + k ...
+PX4_SITL_AUTOPILOT_PORT_BASE = 14580
+#: ... and sends to 14540 + k, where the onboard computer / MAVSDK (``udp://:14540``) listens.
+PX4_SITL_ONBOARD_PORT_BASE = 14540
+
+
+def px4_sitl_system_id(instance: int) -> int:
+    """MAVLink system id of PX4 SITL instance ``k``: ``k + 1``."""
+    return int(instance) + 1
 
 
 def frame_name(frame: int) -> str:
@@ -178,25 +220,56 @@ def is_vehicle_heartbeat(msg) -> bool:
             and msg.type not in (MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER))
 
 
-def _px4_custom_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
+class Px4MainMode(enum.IntEnum):
+    """PX4 main modes (px4_custom_mode.h)."""
+
+    MANUAL = 1
+    ALTCTL = 2
+    POSCTL = 3
+    AUTO = 4
+    ACRO = 5
+    OFFBOARD = 6
+    STABILIZED = 7
 
 
+class Px4AutoSubMode(enum.IntEnum):
+    """PX4 sub modes of AUTO."""
+
+    READY = 1
+    TAKEOFF = 2
+    LOITER = 3
+    MISSION = 4
+    RTL = 5
+    LAND = 6
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """HEARTBEAT custom_mode of a PX4 mode: ``main << 16 | sub << 24``."""
+    return (int(main) << 16) | (int(sub) << 24)
+
+
+def decode_px4_custom_mode(custom_mode: int) -> tuple[int, int]:
+    """(main, sub) of a PX4 HEARTBEAT custom_mode."""
+    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
+
+
+_M, _S = Px4MainMode, Px4AutoSubMode
 #: PX4 custom modes: name -> (main mode, sub mode).  HEARTBEAT custom_mode = main<<16 | sub<<24.
 PX4_MODES: dict[str, tuple[int, int]] = {
-    "MANUAL": (1, 0),
-    "ALTCTL": (2, 0),
-    "POSCTL": (3, 0),
-    "AUTO_READY": (4, 1),
-    "TAKEOFF": (4, 2),
-    "HOLD": (4, 3),          # AUTO.LOITER
-    "MISSION": (4, 4),
-    "RTL": (4, 5),
-    "LAND": (4, 6),
-    "ACRO": (5, 0),
-    "OFFBOARD": (6, 0),
-    "STABILIZED": (7, 0),
+    "MANUAL": (int(_M.MANUAL), 0),
+    "ALTCTL": (int(_M.ALTCTL), 0),
+    "POSCTL": (int(_M.POSCTL), 0),
+    "AUTO_READY": (int(_M.AUTO), int(_S.READY)),
+    "TAKEOFF": (int(_M.AUTO), int(_S.TAKEOFF)),
+    "HOLD": (int(_M.AUTO), int(_S.LOITER)),          # AUTO.LOITER
+    "MISSION": (int(_M.AUTO), int(_S.MISSION)),
+    "RTL": (int(_M.AUTO), int(_S.RTL)),
+    "LAND": (int(_M.AUTO), int(_S.LAND)),
+    "ACRO": (int(_M.ACRO), 0),
+    "OFFBOARD": (int(_M.OFFBOARD), 0),
+    "STABILIZED": (int(_M.STABILIZED), 0),
 }
+del _M, _S
 #: ArduCopter mode numbers (HEARTBEAT custom_mode and DO_SET_MODE param2).
 ARDUCOPTER_MODES: dict[str, int] = {
     "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5,
@@ -252,7 +325,7 @@ def custom_mode_of(autopilot: Autopilot, mode: str) -> int:
     """The HEARTBEAT ``custom_mode`` a vehicle reports while in ``mode``."""
     name = mode.upper()
     if autopilot is Autopilot.PX4:
-        return _px4_custom_mode(*PX4_MODES[name])
+        return px4_custom_mode(*PX4_MODES[name])
     if autopilot is Autopilot.ARDUPILOT:
         return ARDUCOPTER_MODES["LOITER" if name == "HOLD" else name]
     raise ValueError(f"no mode numbers for autopilot flavour {autopilot.value}")
@@ -265,9 +338,9 @@ def mode_name(autopilot: Autopilot, custom_mode: int) -> str:
     """
     cm = int(custom_mode)
     if autopilot is Autopilot.PX4:
-        main, sub = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
+        main, sub = decode_px4_custom_mode(cm)
         for name, (m, s) in PX4_MODES.items():
-            if m == main and (s == sub or (m != 4 and s == 0)):
+            if m == main and (s == sub or (m != Px4MainMode.AUTO and s == 0)):
                 return name
         return f"UNKNOWN({cm})"
     if autopilot is Autopilot.ARDUPILOT:
@@ -289,5 +362,36 @@ def command_result_name(result: int) -> str:
     return _RESULT_NAMES.get(int(result), f"RESULT_{int(result)}")
 
 
-#: EXTENDED_SYS_STATE landed_state (MAV_LANDED_STATE).
-LANDED_STATE_NAMES = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+class LandedState(int, enum.Enum):
+    """EXTENDED_SYS_STATE landed_state (MAV_LANDED_STATE).
+
+    An ``int`` mix-in (so ``int(state)`` is the wire value and it compares equal to it) that
+    keeps :class:`enum.Enum`'s ``str()`` (``"LandedState.ON_GROUND"``), unlike IntEnum.
+    """
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+#: EXTENDED_SYS_STATE landed_state (MAV_LANDED_STATE) number -> name.
+LANDED_STATE_NAMES = {int(s): s.name for s in LandedState}
+
+
+def parse_datagram(codec, data: bytes | None):
+    """Feed one received datagram to a pymavlink ``codec`` and yield every message it
+    completes, in order, ``BAD_DATA`` included (the caller decides what to do with those).
+
+    Nothing is yielded for an empty ``data``.  Messages are yielded as they are parsed, so a
+    caller that handles each one before asking for the next sees the same order as a
+    hand-written ``parse_char`` loop.
+    """
+    chunk = data
+    while data:
+        m = codec.parse_char(chunk)
+        chunk = b""
+        if m is None:
+            return
+        yield m

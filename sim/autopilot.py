@@ -58,8 +58,17 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from flight import protocol
 from flight.frames import (enu_to_ned, flu_to_frd, frd_to_flu, ned_to_enu, yaw_enu_to_ned,
                            yaw_ned_to_enu, yaw_rate_frd_to_flu)
+# The MAVLink/PX4 facts (modes, masks, frames, ids, ports) live in flight.protocol; the names
+# this module has always exported (Px4MainMode, LandedState, px4_custom_mode, ...) are
+# re-exported from there.
+from flight.protocol import (ARM_FORCE_MAGIC, AUTOPILOT_COMPONENT_ID, FRAME_BODY_FRD,
+                             FRAME_BODY_NED, FRAME_LOCAL_NED, MASK_ACCELERATION, MASK_FORCE,
+                             MASK_POSITION, MASK_VELOCITY, MASK_YAW, MASK_YAW_RATE, PX4_MODES,
+                             LandedState, Px4AutoSubMode, Px4MainMode, decode_px4_custom_mode,
+                             px4_custom_mode)
 from sim.airframe import DEFAULT_AIRFRAME, GRAVITY_M_S2, QuadrotorAirframe
 from sim.control import CascadedController, ControllerGains, ControlOutput
 from sim.state import VehicleState
@@ -81,56 +90,21 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-PX4_SITL_LOCAL_PORT_BASE = 14580
+PX4_SITL_LOCAL_PORT_BASE = protocol.PX4_SITL_AUTOPILOT_PORT_BASE
 """PX4 SITL instance k binds its onboard/API link on 14580 + k ..."""
-PX4_SITL_REMOTE_PORT_BASE = 14540
+PX4_SITL_REMOTE_PORT_BASE = protocol.PX4_SITL_ONBOARD_PORT_BASE
 """... and sends to 14540 + k, where the onboard computer / MAVSDK listens."""
 
-_MAV_COMP_ID_AUTOPILOT1 = 1
 _EARTH_RADIUS_M = 6_371_000.0
-_FORCE_DISARM_MAGIC = 21196
-
-
-class Px4MainMode(enum.IntEnum):
-    """PX4 main modes (px4_custom_mode.h)."""
-
-    MANUAL = 1
-    ALTCTL = 2
-    POSCTL = 3
-    AUTO = 4
-    ACRO = 5
-    OFFBOARD = 6
-    STABILIZED = 7
-
-
-class Px4AutoSubMode(enum.IntEnum):
-    """PX4 sub modes of AUTO."""
-
-    READY = 1
-    TAKEOFF = 2
-    LOITER = 3
-    MISSION = 4
-    RTL = 5
-    LAND = 6
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """HEARTBEAT custom_mode of a PX4 mode: ``main << 16 | sub << 24``."""
-    return (int(main) << 16) | (int(sub) << 24)
-
-
-def decode_px4_custom_mode(custom_mode: int) -> tuple[int, int]:
-    """(main, sub) of a PX4 HEARTBEAT custom_mode."""
-    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
 
 
 class FlightMode(enum.Enum):
-    """The modes this autopilot implements, with their PX4 encoding."""
+    """The modes this autopilot implements, with their PX4 (main, sub) encoding."""
 
-    HOLD = (Px4MainMode.AUTO, Px4AutoSubMode.LOITER)
-    TAKEOFF = (Px4MainMode.AUTO, Px4AutoSubMode.TAKEOFF)
-    LAND = (Px4MainMode.AUTO, Px4AutoSubMode.LAND)
-    OFFBOARD = (Px4MainMode.OFFBOARD, 0)
+    HOLD = PX4_MODES["HOLD"]            # AUTO.LOITER
+    TAKEOFF = PX4_MODES["TAKEOFF"]
+    LAND = PX4_MODES["LAND"]
+    OFFBOARD = PX4_MODES["OFFBOARD"]
 
     @property
     def custom_mode(self) -> int:
@@ -143,16 +117,6 @@ class FlightMode(enum.Enum):
             if main == m and (main != Px4MainMode.AUTO or sub == s):
                 return mode
         return None
-
-
-class LandedState(enum.IntEnum):
-    """MAV_LANDED_STATE."""
-
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
 
 
 @dataclass(frozen=True)
@@ -247,7 +211,7 @@ class AutopilotConfig:
 
     @property
     def system_id(self) -> int:
-        return self.instance + 1
+        return protocol.px4_sitl_system_id(self.instance)
 
     @property
     def resolved_bind_port(self) -> int:
@@ -288,16 +252,6 @@ class _Setpoint:
     @property
     def climbs(self) -> bool:
         return self.velocity_m_s is not None and self.velocity_m_s[2] > 0.1
-
-
-_MASK_POS = 1 | 2 | 4
-_MASK_VEL = 8 | 16 | 32
-_MASK_ACC = 64 | 128 | 256
-_MASK_FORCE = 512
-_MASK_YAW = 1024
-_MASK_YAW_RATE = 2048
-_FRAME_LOCAL_NED = mavlink.MAV_FRAME_LOCAL_NED
-_FRAME_BODY_NED = mavlink.MAV_FRAME_BODY_NED
 
 
 # The frame changes as matrices, *derived from* flight.frames at import (column k is the
@@ -475,7 +429,7 @@ class Px4LikeAutopilot:
         self._sock: socket.socket | None = None
         self._remote: tuple[str, int] = (self.config.remote_host, self.config.resolved_remote_port)
         self._mav = mavlink.MAVLink(_DatagramWriter(self), srcSystem=self.config.system_id,
-                                    srcComponent=_MAV_COMP_ID_AUTOPILOT1)
+                                    srcComponent=AUTOPILOT_COMPONENT_ID)
         self._mav.robust_parsing = True
         self._controller = CascadedController(self.config.airframe, self.config.gains)
 
@@ -663,7 +617,7 @@ class Px4LikeAutopilot:
 
     def _for_us(self, target_system: int, target_component: int) -> bool:
         return (target_system in (0, self.config.system_id)
-                and target_component in (0, _MAV_COMP_ID_AUTOPILOT1))
+                and target_component in (0, AUTOPILOT_COMPONENT_ID))
 
     # ------------------------------------------------------------------ setpoints
     def _handle_setpoint(self, msg) -> None:
@@ -684,23 +638,23 @@ class Px4LikeAutopilot:
     def _parse_setpoint(self, msg) -> _Setpoint | None:
         frame = msg.coordinate_frame
         mask = msg.type_mask
-        if frame not in (_FRAME_LOCAL_NED, _FRAME_BODY_NED):
+        if frame not in (FRAME_LOCAL_NED, FRAME_BODY_NED):
             _log.debug("setpoint rejected: frame %d (PX4 accepts 1 and 8)", frame)
             return None
-        if (mask & _MASK_ACC) != _MASK_ACC or (mask & _MASK_FORCE):
+        if (mask & MASK_ACCELERATION) != MASK_ACCELERATION or (mask & MASK_FORCE):
             _log.debug("setpoint rejected: acceleration/force setpoints not implemented (mask %d)", mask)
             return None
-        pos_bits, vel_bits = mask & _MASK_POS, mask & _MASK_VEL
-        if pos_bits not in (0, _MASK_POS) or vel_bits not in (0, _MASK_VEL):
+        pos_bits, vel_bits = mask & MASK_POSITION, mask & MASK_VELOCITY
+        if pos_bits not in (0, MASK_POSITION) or vel_bits not in (0, MASK_VELOCITY):
             _log.debug("setpoint rejected: partial position/velocity masks (mask %d)", mask)
             return None
         use_pos, use_vel = pos_bits == 0, vel_bits == 0
-        use_yaw, use_yaw_rate = not (mask & _MASK_YAW), not (mask & _MASK_YAW_RATE)
+        use_yaw, use_yaw_rate = not (mask & MASK_YAW), not (mask & MASK_YAW_RATE)
         if not (use_pos or use_vel):
             return None
-        if use_pos and frame != _FRAME_LOCAL_NED:
+        if use_pos and frame != FRAME_LOCAL_NED:
             return None
-        if use_yaw and frame != _FRAME_LOCAL_NED:
+        if use_yaw and frame != FRAME_LOCAL_NED:
             return None
         used = []
         if use_pos:
@@ -717,7 +671,7 @@ class Px4LikeAutopilot:
         if use_vel:
             v = np.array([msg.vx, msg.vy, msg.vz])
             # frame 8: x forward, y right, z down in the heading frame -> FLU heading frame
-            velocity = tuple(frd_to_flu(v).tolist()) if frame == _FRAME_BODY_NED else tuple(
+            velocity = tuple(frd_to_flu(v).tolist()) if frame == FRAME_BODY_NED else tuple(
                 ned_to_enu(v).tolist())
         position = None
         if use_pos:
@@ -762,7 +716,7 @@ class Px4LikeAutopilot:
                 self._arm()
             return mavlink.MAV_RESULT_ACCEPTED
         if msg.param1 == 0.0:
-            force = int(msg.param2) == _FORCE_DISARM_MAGIC
+            force = int(msg.param2) == ARM_FORCE_MAGIC
             if self._armed and self._landed != LandedState.ON_GROUND and not force:
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
                 return mavlink.MAV_RESULT_DENIED
@@ -959,7 +913,7 @@ class Px4LikeAutopilot:
             return ctrl.update_velocity(st, v, dt, yaw_rate_sp_rad_s=yaw_rate, yaw_sp_rad=sp.yaw_enu_rad)
         vx, vy, vz = sp.velocity_m_s
         accel_ff = None
-        if sp.frame == _FRAME_BODY_NED:
+        if sp.frame == FRAME_BODY_NED:
             # heading frame -> world, rotated by the (integrated) yaw setpoint
             psi = ctrl.yaw_sp_rad if ctrl.yaw_sp_rad is not None else st.yaw_rad
             c, s = math.cos(psi), math.sin(psi)
@@ -1060,7 +1014,7 @@ class Px4LikeAutopilot:
             tm = self._telemetry()
             unknown = [math.nan] + [0.0] * 20   # MAVLink: NaN in the first element = unknown
             time_us = int(round((self._now_s - self._boot_time_s) * 1e6))
-            mav.odometry_send(time_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+            mav.odometry_send(time_us, FRAME_LOCAL_NED, FRAME_BODY_FRD,
                               *tm.position_ned, tm.quaternion_ned_frd, *tm.velocity_body_frd,
                               *tm.rates_frd, unknown, unknown, 0,
                               mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
@@ -1084,8 +1038,8 @@ class Px4LikeAutopilot:
             if self._mode != FlightMode.OFFBOARD or out is None:
                 return
             vx, vy, vz = enu_to_ned(np.array(out.velocity_sp_enu_m_s)).tolist()
-            mask = _MASK_POS | _MASK_ACC | _MASK_YAW_RATE
-            mav.position_target_local_ned_send(self._time_boot_ms(), mavlink.MAV_FRAME_LOCAL_NED, mask,
+            mask = MASK_POSITION | MASK_ACCELERATION | MASK_YAW_RATE
+            mav.position_target_local_ned_send(self._time_boot_ms(), FRAME_LOCAL_NED, mask,
                                                0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0,
                                                float(yaw_enu_to_ned(out.yaw_sp_rad)), 0.0)
 
