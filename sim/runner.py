@@ -639,17 +639,18 @@ class SitlRun:
             while si < len(states) and states[si][0] <= t + 1e-9:
                 latest[states[si][1]] = states[si]
                 si += 1
-            xs, ps = [], []
+            xs, ps, errs_t = [], [], []
             for v in followers:
-                if v in latest:
-                    xs.append(latest[v][3])
-                    ps.append(latest[v][4])
+                if v in latest:      # compared with the truth at the estimate's own time
+                    ts_v, x, P = latest[v][0], latest[v][3], latest[v][4]
                 else:
-                    xs.append(self.x0[v])
-                    ps.append(np.diag(P0_DIAG))
-            xt = truth_at(t)
-            err = np.stack(xs) - xt
-            err[:, 3] = wrap_angle(err[:, 3])
+                    ts_v, x, P = th, self.x0[v], np.diag(P0_DIAG)
+                xs.append(x)
+                ps.append(P)
+                e = x - truth_at(ts_v)[v - 2]
+                e[3] = float(wrap_angle(e[3]))
+                errs_t.append(e)
+            err = np.stack(errs_t)
             series_rmse.append(float(np.sqrt(np.mean(err ** 2))))
             series_lmax.append(max(float(np.linalg.eigvalsh(p)[-1]) for p in ps))
             q_lead = tq[int(np.clip(np.searchsorted(tt, t), 0, tt.size - 1))][0]
@@ -853,7 +854,7 @@ def _main(args) -> int:
                      f"output in {cfg.out_dir}\n")
     try:
         res = run(cfg, _bar(sys.stderr))
-    except RunError as exc:
+    except (RunError, FlightError, OSError) as exc:
         sys.stderr.write(f"\ncg-sim run: error: {exc}\n")
         return 1
     except KeyboardInterrupt:

@@ -1,0 +1,117 @@
+"""`cg-sim run` end to end: MuJoCo world, PX4-like autopilots on UDP loopback, the radio
+and the clock on loopback Zenoh, three `cg-planner run` daemons as separate processes.
+
+* a seeded 3-vehicle lockstep run takes off, hands over to the daemons, flies their plans,
+  lands, and ends with a smaller estimation error and covariance than it started with;
+  its .tlogs hold the whole flight (ground station and daemon traffic), its processes
+  are all gone afterwards;
+* a daemon that dies mid-run ends the run with a clear error naming it, and no process
+  of the run survives;
+* bad command-line input is one line on stderr and a non-zero exit, no traceback.
+
+The run is the issue's 15 s scenario (shorter missions do not move the vehicles enough for
+the range-only EKF to gain on its prior: measured 0.335 -> 0.352 RMSE after 10 s, 0.335 ->
+0.221 after 15 s, seed 0); ~40-50 s of wall time on the loaded 2-core build machine.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flight.tlog import read_tlog
+from sim.runner import RunConfig, RunError, SitlRun
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _pids_alive(pids) -> list[int]:
+    out = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        # a zombie is not a survivor only if it has been reaped: check /proc state
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().split()[2]
+        except OSError:
+            continue
+        if state != "Z":
+            out.append(pid)
+    return out
+
+
+@pytest.mark.slow
+def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(tmp_path):
+    cfg = RunConfig(n_robots=3, duration_s=15.0, seed=0, out_dir=str(tmp_path))
+    run = SitlRun(cfg)
+    res = run.run()
+    r = res.record
+    # the estimate improved: error and covariance
+    assert res.final_rmse < res.initial_rmse, (res.initial_rmse, res.final_rmse)
+    assert r["trace_P_tf"] < 2 * sum([0.4, 0.4, 0.4, 0.3])       # trace of the two P0
+    # the daemons planned, flew and stopped cleanly; everything was recorded
+    assert r["n_plans"] >= 3 and r["ranges_published"] > 300
+    assert r["daemon_exit_codes"] == {1: 0, 2: 0, 3: 0}
+    assert r["min_height_m"] > 0.5
+    assert _pids_alive([d.proc.pid for d in run.daemons]) == []
+    for name in ("trajectories.png", "lambda_max_P.png", "recording.npz", "plans.json",
+                 "swarm.toml"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert "| same | 1 |" in res.table and "lambda_max(P_tf)" in res.table
+    for vid in (1, 2, 3):
+        types: dict[str, int] = {}
+        for rec in read_tlog(tmp_path / f"vehicle{vid}.tlog"):
+            t = rec.msg.get_type()
+            types[t] = types.get(t, 0) + 1
+        # ground station take-off and landing, the daemon's offboard stream, the telemetry
+        assert types.get("COMMAND_LONG", 0) >= 3          # arm, takeoff, land (+ daemon's)
+        assert types.get("SET_POSITION_TARGET_LOCAL_NED", 0) > 100
+        assert types.get("ODOMETRY", 0) > 500 and types.get("COMMAND_ACK", 0) >= 3
+        sp = np.load(tmp_path / "recording.npz")[f"setpoints_{vid}"]
+        assert sp.shape[1] == 5 and np.all(np.abs(sp[:, 1:4]) <= 1.0 + 1e-6)
+
+
+@pytest.mark.slow
+def test_a_daemon_that_dies_ends_the_run_with_a_clear_error_and_no_survivors(tmp_path):
+    killed = {}
+
+    def progress(phase, t, run):
+        if phase == "mission" and not killed and t - run.t_handover > 1.0:
+            d = run.daemons[1]
+            os.kill(d.proc.pid, signal.SIGKILL)
+            killed["pids"] = [x.proc.pid for x in run.daemons]
+
+    run = SitlRun(RunConfig(duration_s=6.0, seed=1, out_dir=str(tmp_path)), progress)
+    with pytest.raises(RunError, match=r"planner daemon 2 exited with status -9 during mission"):
+        run.run()
+    assert killed
+    deadline = time.monotonic() + 5.0
+    while _pids_alive(killed["pids"]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _pids_alive(killed["pids"]) == []
+    assert run.bus is not None and not run.bus.is_open
+    assert run.fleet.autopilots == []
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--robots", "1"], "robots: need an integer in [2, 8]"),
+    (["--duration", "-3"], "must be a positive number"),
+    (["--metric", "lambda_min"], "invalid choice"),
+    (["--seed", "x"], "not an integer"),
+    (["--robots", "4", "--config", "2"], "--config applies to 3 robots only"),
+])
+def test_bad_input_is_one_clear_line_and_a_non_zero_exit(args, message):
+    p = subprocess.run([sys.executable, "-m", "sim.cli", "run", *args], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0
+    assert message in p.stderr
+    assert "Traceback" not in p.stderr
