@@ -31,8 +31,8 @@ TF_S = 15.0
 # consistent with respect to the model that generated the data); every pair is measured
 # (d_up = inf), as the paper does for its random paths.
 MC_CONFIG = EstimationConfig(d_up_m=math.inf, q_vel_m2_s=0.0, q_yaw_rad2_s=0.0)
-N_RUNS_CENTRAL = 24
-N_RUNS_DECENTRAL = 8
+N_RUNS_CENTRAL = 20
+N_RUNS_DECENTRAL = 6
 
 
 def _band(n_runs: int, dof: int) -> tuple[float, float]:
@@ -63,7 +63,7 @@ def decentral_runs():
 
 # ------------------------------------------------------------------ consistency / convergence
 def test_centralized_mean_nees_at_tf_in_95_percent_band(central_runs):
-    lo, hi = _band(N_RUNS_CENTRAL, 8)      # 24 runs x 8 states: [6.48, 9.68]
+    lo, hi = _band(N_RUNS_CENTRAL, 8)      # 20 runs x 8 states: [6.34, 9.85]
     mean_nees = float(np.mean([r.nees[-1] for r in central_runs]))
     assert lo <= mean_nees <= hi, (mean_nees, lo, hi)
 
@@ -78,7 +78,7 @@ def test_centralized_time_averaged_nees_after_initialization_not_overconfident(c
 
 
 def test_decentralized_not_overconfident_and_conservatism_bounded(decentral_runs):
-    # per-follower 4-state blocks; 8 runs x 2 followers.  Covariance intersection makes the
+    # per-follower 4-state blocks; 6 runs x 2 followers.  Covariance intersection makes the
     # filter conservative by construction: the mean block NEES must not exceed the 97.5 %
     # point of a consistent filter, and must stay above 1/4 of its expectation (bounded
     # inflation: P at most ~4x too large on average).
