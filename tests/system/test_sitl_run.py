@@ -115,3 +115,42 @@ def test_bad_input_is_one_clear_line_and_a_non_zero_exit(args, message):
     assert p.returncode != 0
     assert message in p.stderr
     assert "Traceback" not in p.stderr
+
+
+def _run_processes(swarm: str) -> list[int]:
+    """Pids of live processes whose command line names ``swarm`` (the run's daemons)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if swarm.encode() in cmd:
+            out.append(int(d.name))
+    return _pids_alive(out)
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_every_daemon_and_exits_130(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--duration", "60",
+                          "--out", str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    swarm = f"sitl{p.pid}"
+    try:
+        deadline = time.monotonic() + 120.0
+        while len(_run_processes(swarm)) < 3:        # the three daemons are up
+            assert p.poll() is None, p.communicate()
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        time.sleep(3.0)                              # well into take-off or the mission
+        daemons = _run_processes(swarm)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert _pids_alive(daemons) == [] and _run_processes(swarm) == []
