@@ -262,3 +262,23 @@ def test_lost_flight_link_stops_commanding_stream_brakes_and_stops(rig):
     veh.paused.clear()                 # back: the stream is not restarted on its own
     time.sleep(1.0)
     assert len(veh.setpoints) == n
+
+
+# ---------------------------------------------------------------- fixed final time
+def test_fixed_tf_stops_replanning_flies_the_final_plan_to_tf_then_brakes(rig):
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    leader = FakeLeader(rig.bus("fixedtf", 1))
+    cfg = config(planner={"horizon_mode": "fixed_tf", "horizon_s": 6.0, "min_horizon_s": 3.0,
+                          "replan_period_s": 1.0})
+    d = rig.daemon(2, cfg, veh, "fixedtf")
+    assert wait(lambda: (leader.twist() or True) and d._plan_is_final, 30.0)
+    final = d.plan
+    t_f = d._mission_start_s + 6.0
+    assert final is not None and abs(final.t_end_s - t_f) < 1e-6   # every plan ends at tf
+    pump(leader.twist, 0.5)
+    submitted = d.counters()["solve.submitted"]
+    assert wait(lambda: (leader.twist() or True) and d.counters().get("plan.expired", 0) == 1,
+                30.0)
+    assert time.time() >= t_f - 0.1
+    assert d.plan is final and d.counters()["solve.submitted"] == submitted  # no replans
+    assert wait(lambda: (leader.twist() or True) and d.mode in (Mode.BRAKING, Mode.HOLDING), 5.0)
