@@ -83,6 +83,7 @@ def cmd_run(args) -> int:
     vid = args.id
     if vid not in cfg.swarm.vehicle_ids:
         raise ValueError(f"--id {vid} is not in swarm.vehicle_ids {list(cfg.swarm.vehicle_ids)}")
+    cfg.initial_estimate(vid)   # a follower without x0: a clear error before any I/O
     conn = args.mavlink or cfg.vehicle(vid).mavlink
     link_cfg = (LinkConfig(connection=conn, target_system=args.sysid or vid) if conn
                 else LinkConfig.px4_sitl(vid - 1, target_system=args.sysid or vid))
