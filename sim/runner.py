@@ -79,7 +79,8 @@ class RunConfig:
     realtime: bool = False
     out_dir: str = "out/sitl"
     configuration: int = 0           # initial configuration of sim.experiment
-    takeoff_alt_m: float = 3.0       # hover height before the hand-over
+    takeoff_alt_m: float = 5.0       # hover height before the hand-over (the planner has no
+                                     # altitude floor: it commands up to 0.8 m/s down)
     max_lead_s: float = 0.1          # lockstep: simulator ahead of the slowest daemon at most
     speed: float = 1.0               # lockstep: and at most this x real time (the solvers
                                      # run on wall time: a solve costs speed x its wall time)

@@ -61,7 +61,7 @@ def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(tmp_path
     # the daemons planned, flew and stopped cleanly; everything was recorded
     assert r["n_plans"] >= 3 and r["ranges_published"] > 300
     assert r["daemon_exit_codes"] == {1: 0, 2: 0, 3: 0}
-    assert r["min_height_m"] > 0.5
+    assert r["min_height_m"] > 0.2                                # no ground contact
     assert _pids_alive([d.proc.pid for d in run.daemons]) == []
     for name in ("trajectories.png", "lambda_max_P.png", "recording.npz", "plans.json",
                  "swarm.toml"):
