@@ -316,7 +316,8 @@ def assemble_constructability(poses, quad_w, inv_noise_pairs, d_low_m=D_LOW_M, d
         jac[:, p, KAPPA * i:KAPPA * i + KAPPA] = gi[:, p]
         jac[:, p, KAPPA * j:KAPPA * j + KAPPA] = gj[:, p]
     jac = jac[..., KAPPA:]
-    return np.einsum("sp,spa,spb->ab", weight, jac, jac)
+    flat = jac.reshape(-1, jac.shape[-1])                               # (S P, m)
+    return flat.T @ (weight.reshape(-1, 1) * flat)
 
 
 # --------------------------------------------------------------------------- public API

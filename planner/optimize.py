@@ -35,7 +35,7 @@ Constraints (not all in the paper; docs/math.md gives the reasons)
 
 Solver: IPOPT with exact Hessian, built once per problem shape (role, neighbour slots, K,
 N, objective) and re-solved with new parameters; warm start from the previous solution
-shifted in time (primal and multipliers); a wall-time cap; on failure or timeout the
+refit on the shifted horizon (primal) and the previous multipliers; a wall-time cap; on failure or timeout the
 previous plan stays in force and the result says so (:class:`SolveStatus`).
 """
 
@@ -332,6 +332,9 @@ def _ipopt_options(cfg: PlannerConfig, warm: bool) -> dict:
         "ipopt.max_wall_time": float(cfg.max_wall_time_s),
         "ipopt.mu_strategy": "adaptive",
         "ipopt.linear_solver": "mumps",
+        # AMD ordering: 3.5x less CPU than MUMPS's default on the centralized problem
+        # (docs/performance.md), no change on the local ones
+        "ipopt.mumps_pivot_order": 0,
     }
     if warm:
         opts.update({"ipopt.warm_start_init_point": "yes",
@@ -596,7 +599,12 @@ def _initial_guess(cfg: PlannerConfig, t0_s: float, horizon_s: float,
                    warm: InputSpline | None) -> np.ndarray:
     lo, hi = cfg.bounds()
     if warm is None:
-        return np.zeros((KAPPA, cfg.n_ctrl))
+        # hovering is a stationary point of every metric (no motion, no new directions):
+        # start from a slow circle instead (forward speed and yaw rate at 30 % of the box)
+        guess = np.zeros((KAPPA, cfg.n_ctrl))
+        guess[0] = 0.3 * cfg.u_up
+        guess[3] = 0.3 * cfg.u_up
+        return guess
     shifted = warm.resampled(t0_s, horizon_s, cfg.n_ctrl)
     return np.clip(shifted.control_points, lo, hi)
 
