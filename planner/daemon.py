@@ -258,6 +258,9 @@ class Daemon:
         self._state_hist: dict[int, collections.deque] = {}
         self._rng = np.random.default_rng(config.planner.seed + vehicle_id)
         self.loop_cpu_s = 0.0   # CPU time of the control loop's ticks
+        self.ekf_cpu_s = 0.0    # CPU time of the estimation thread
+        self._ekf_threaded = False
+        self._est: tuple[float, np.ndarray, np.ndarray] | None = None   # (t, x_hat, P)
         self._lock = threading.Lock()
         self._started = False
         on_message = getattr(bus, "on_message", None)
@@ -278,6 +281,12 @@ class Daemon:
         self.start()
         ts = self.config.estimation.ts_s
         next_t = self.clock.now_s()
+        ekf_thread = None
+        if not self.is_leader:
+            self._ekf_threaded = True
+            ekf_thread = threading.Thread(target=self._estimation_loop, args=(stop,),
+                                          name="cg-ekf", daemon=True)
+            ekf_thread.start()
         try:
             while not stop.is_set():
                 t_begin = time.perf_counter()
@@ -299,7 +308,35 @@ class Daemon:
                 if self.clock.sleep_until(next_t, stop):
                     break
         finally:
+            stop.set()
+            if ekf_thread is not None:
+                ekf_thread.join(timeout=5.0)
             self.shutdown()
+
+    def _estimation_loop(self, stop: threading.Event) -> None:
+        """Followers: the EKF at Ts on its own thread, so that a slow step (the EKF's batch
+        re-solves take up to ~0.3 s) never delays the setpoint updates of the main loop."""
+        ts = self.config.estimation.ts_s
+        next_t = self.clock.now_s()
+        while not stop.is_set():
+            cpu_begin = time.thread_time()
+            try:
+                now = self.clock.now_s()
+                tel = self.link.telemetry()
+                u_own = self._own_twist(tel)
+                age = tel.velocity_age_s if math.isfinite(tel.velocity_age_s) else 0.0
+                self._own_hist.append((now - age, u_own))
+                self._estimate(now, u_own)
+            except Exception:
+                log.exception("estimation step failed")
+                self.count("ekf.step_errors")
+            self.ekf_cpu_s += time.thread_time() - cpu_begin
+            next_t += ts
+            now = self.clock.now_s()
+            if next_t < now - ts:
+                next_t = now
+            if self.clock.sleep_until(next_t, stop):
+                return
 
     def shutdown(self) -> None:
         """Zero velocity, stream stopped, STOPPED status published, worker stopped."""
@@ -338,6 +375,7 @@ class Daemon:
             bus = {}
         own["cpu.loop_ms"] = int(1e3 * self.loop_cpu_s)
         own["cpu.solver_ms"] = int(1e3 * self.worker.cpu_s)
+        own["cpu.ekf_ms"] = int(1e3 * self.ekf_cpu_s)
         return {**bus, **own}
 
     def _on_plan_received(self, msg) -> None:
@@ -353,7 +391,8 @@ class Daemon:
         tel = self.link.telemetry()
         u_own = self._own_twist(tel)
         t_sample = now - (tel.velocity_age_s if math.isfinite(tel.velocity_age_s) else 0.0)
-        self._own_hist.append((min(t_sample, now), u_own))
+        if not self._ekf_threaded:
+            self._own_hist.append((min(t_sample, now), u_own))
         if not tel.link_alive:
             self._counters["link.not_alive_ticks"] += 1
         elif not self._stream_started:
@@ -369,7 +408,7 @@ class Daemon:
             self._publish(self.bus.publish_twist, LeaderTwist(
                 self.vehicle_id, t_tw, tuple(float(v) for v in u_own[:3]), float(u_own[3])))
             self._drain_ranges_leader(now)
-        else:
+        elif not self._ekf_threaded:
             self._estimate(now, u_own)
         nbr_states = self._fresh_states(now)
         neighbours = self._neighbour_set(now, nbr_states)
@@ -466,8 +505,9 @@ class Daemon:
                 self._counters["ekf.predict_failed"] += 1
                 return
             self._update_ranges(ekf, now)
-        self._publish(self.bus.publish_state,
-                      State(self.vehicle_id, ekf.t_s, ekf.x_hat_i, _sym(ekf.P_i)))
+        x_hat, P = ekf.x_hat_i, _sym(ekf.P_i)
+        self._est = (ekf.t_s, x_hat, P)      # one atomic assignment: what the loop reads
+        self._publish(self.bus.publish_state, State(self.vehicle_id, ekf.t_s, x_hat, P))
 
     def _update_ranges(self, ekf: DecentralizedEKF, now: float) -> None:
         tol = self._est_cfg.tolerance_s
@@ -532,9 +572,10 @@ class Daemon:
                 if j in self.config.swarm.vehicle_ids and j != self.config.swarm.leader_id}
 
     def _own_position(self) -> np.ndarray:
-        if self.is_leader or self.ekf is None:
-            return np.zeros(3) if self.is_leader else self._x0[:3]
-        return self.ekf.x_hat_i[:3]
+        if self.is_leader:
+            return np.zeros(3)
+        est = self._est
+        return self._x0[:3].copy() if est is None else est[1][:3]
 
     def _neighbour_set(self, now: float, states: dict[int, State]) -> set[int]:
         """Fresh neighbours within communication range (Du) of this vehicle's estimate."""
@@ -619,8 +660,11 @@ class Daemon:
         if self.is_leader:
             pose0, own_prior, x_hat, P = np.zeros(4), None, np.zeros(4), np.zeros((4, 4))
         else:
-            x_hat, P = self.ekf.x_hat_i, _sym(self.ekf.P_i)
-            pose0, own_prior = x_hat, self.ekf.info_z()
+            est = self._est
+            if est is None:
+                return
+            _, x_hat, P = est
+            pose0, own_prior = x_hat, prior_info_z(P, float(x_hat[3]))
         initial = None
         if self.planner.current is None and pc.initial_guess == "random":
             # zero inputs are a stationary point of the objective when everyone hovers:
@@ -767,8 +811,9 @@ class Daemon:
             h |= Health.PLAN_VALID
         if clock_ok:
             h |= Health.CLOCK
-        if self.is_leader or (self.ekf is not None and np.all(np.isfinite(self.ekf.P))
-                              and float(np.max(np.diag(self.ekf.P))) < 1e3):
+        est = self._est
+        if self.is_leader or (est is not None and np.all(np.isfinite(est[2]))
+                              and float(np.max(np.diag(est[2]))) < 1e3):
             h |= Health.ESTIMATE
         return h
 
@@ -788,11 +833,12 @@ class Daemon:
                       min(self._last_solve_s, 3600.0), nbrs, self._status_counters())
 
     def snapshot(self) -> DaemonSnapshot:
-        if self.is_leader or self.ekf is None:
+        est = self._est
+        if self.is_leader or est is None:
             x, P = (np.zeros(4), np.zeros((4, 4))) if self.is_leader else \
                 (self._x0.copy(), self._est_cfg.p0())
         else:
-            x, P = self.ekf.x_hat_i, self.ekf.P_i
+            x, P = est[1].copy(), est[2].copy()
         try:
             stream = self.link.telemetry().stream
         except Exception:

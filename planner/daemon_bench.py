@@ -102,6 +102,7 @@ def run(n: int, duration_s: float, workdir: Path, extra_toml: str = "") -> dict:
             "cpu_pct_of_one_core": 100.0 * s["cpu_s"] / s["wall_s"],
             "loop_cpu_pct": 0.1 * c.get("cpu.loop_ms", 0) / s["wall_s"],
             "solver_cpu_pct": 0.1 * c.get("cpu.solver_ms", 0) / s["wall_s"],
+            "ekf_cpu_pct": 0.1 * c.get("cpu.ekf_ms", 0) / s["wall_s"],
             "wall_s": s["wall_s"], "ticks": c.get("tick.count", 0),
             "tick_overruns": c.get("tick.overruns", 0),
             "solves_accepted": c.get("solve.accepted", 0),
