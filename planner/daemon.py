@@ -5,7 +5,7 @@ link, a peer bus, a range source, a clock): no pymavlink, no zenoh here.  One co
 (:meth:`Daemon.run`, one :meth:`Daemon.tick` every Ts on the injected clock) does, in order:
 
 1. read the vehicle telemetry (own body velocity, yaw rate, link state);
-2. EKF (followers): predict to ``now - lag`` with the own twist and the leader's twist
+2. EKF (followers; on its own thread in :meth:`Daemon.run`): predict to ``now - lag`` with the own twist and the leader's twist
    (Remark 1), update with the buffered ranges of that step that involve this vehicle
    (own ``d_ij`` and received ``d_ji``, neighbours' broadcast estimates), publish State;
    the leader publishes its twist instead (it has no EKF: it is the frame's origin);
