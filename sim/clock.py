@@ -48,8 +48,16 @@ class ClockPublisher:
     def due(self, sim_time_s: float) -> bool:
         return self.last_t_s is None or sim_time_s >= self.last_t_s + self.period_s - 1e-9
 
+    #: published times are the tick's nominal time k * period plus this: a daemon that
+    #: waits for ``now >= next_t`` with ``next_t`` accumulated by repeated ``+= Ts`` must
+    #: not see ``14.449999999999999 < 14.450000000000003`` and wait for a tick the gate
+    #: withholds (the run deadlocked exactly so at 14.45 s before this)
+    EPSILON_S = 1e-6
+
     def publish(self, sim_time_s: float) -> Clock:
-        msg = Clock(self.time_offset_s + float(sim_time_s), self.step)
+        t = self.time_offset_s + float(sim_time_s)
+        t = round(t / self.period_s) * self.period_s + self.EPSILON_S
+        msg = Clock(max(t, 0.0), self.step)
         self.bus.publish_clock(msg)
         self.step += 1
         self.last_t_s = float(sim_time_s)

@@ -17,9 +17,11 @@ hardware.  ``docs/sitl.md`` has the picture; the phases:
    lands every vehicle and waits for the auto-disarm;
 5. metrics (the experiment's table), plots, JSON.
 
-Lockstep (default): daemons run ``--clock sim`` and the simulator keeps at most
-``max_lead_s`` ahead of the slowest daemon (:class:`sim.clock.DaemonProgress`).  Real time
-(``--realtime``): daemons on wall clocks, the simulation paced to the wall clock.
+Lockstep (default): daemons run ``--clock sim``; the simulator keeps at most
+``max_lead_s`` ahead of the slowest follower (:class:`sim.clock.DaemonProgress`) and at
+most ``speed`` x real time (the daemons' solvers and setpoint streams run on wall time).
+Real time (``--realtime``): daemons on wall clocks, the simulation paced to the wall clock.
+Not bit-reproducible: see ``docs/sitl.md`` for what an exact lockstep needs.
 """
 
 from __future__ import annotations
@@ -81,7 +83,9 @@ class RunConfig:
     configuration: int = 0           # initial configuration of sim.experiment
     takeoff_alt_m: float = 5.0       # hover height before the hand-over (the planner has no
                                      # altitude floor: it commands up to 0.8 m/s down)
-    max_lead_s: float = 0.1          # lockstep: simulator ahead of the slowest daemon at most
+    max_lead_s: float = 0.125        # lockstep: simulator ahead of the slowest follower at most
+                                     # (2.5 ticks: a follower's EKF step can slip one tick on
+                                     # floating point; a tighter gate deadlocks)
     speed: float = 1.0               # lockstep: and at most this x real time (the solvers
                                      # run on wall time: a solve costs speed x its wall time)
     clock_period_s: float = 0.05     # = the daemons' EKF period Ts
