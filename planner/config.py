@@ -236,9 +236,11 @@ class SafetySection:
     after_hold: str = "stop_stream"       # ... then stop streaming (autopilot failsafe) or "hold"
     auto_engage: bool = False             # never arm / switch to offboard unless true
     telemetry_max_age_s: float = 0.5      # own velocity older: not used by the EKF
+    neighbour_timeout_s: float = 1.0      # a neighbour whose state/twist is older is absent
 
     def __post_init__(self) -> None:
-        for name in ("plan_max_age_s", "neighbour_plan_max_age_s", "telemetry_max_age_s"):
+        for name in ("plan_max_age_s", "neighbour_plan_max_age_s", "telemetry_max_age_s",
+                     "neighbour_timeout_s"):
             _number(f"safety.{name}", getattr(self, name), lo=0.0, lo_open=True)
         for name in ("brake_s", "hold_s"):
             _number(f"safety.{name}", getattr(self, name), lo=0.0)

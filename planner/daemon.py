@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 from planner.config import SwarmConfig
-from planner.estimation import DecentralizedEKF, RangeMeasurement, UpdateStatus
+from planner.estimation import DecentralizedEKF, RangeMeasurement
 from planner.gramian import inverse_noise_pairs, prior_info_z
 from planner.optimize import LocalPlanner, NeighbourInfo, PlanResult, Role
 from planner.peers.wire import Health, Kind, LeaderTwist, Mode, Plan, State, Status, WireError
@@ -566,8 +566,7 @@ class Daemon:
 
     # -- neighbours
     def _fresh_states(self, now: float) -> dict[int, State]:
-        age = max(self.config.estimation.neighbour_state_max_age_s,
-                  self.config.estimation.lag + 2 * self.config.estimation.ts_s)
+        age = self.config.safety.neighbour_timeout_s
         return {j: s for j, s in self.bus.latest_fresh(Kind.STATE, now, age).items()
                 if j in self.config.swarm.vehicle_ids and j != self.config.swarm.leader_id}
 
@@ -584,7 +583,7 @@ class Daemon:
         out = set()
         if not self.is_leader:
             tw = self.bus.latest_twist()
-            age = self.config.estimation.twist_max_age_s
+            age = self.config.safety.neighbour_timeout_s
             if tw is not None and now - age <= tw.t_s <= now + age and np.linalg.norm(me) <= d_up:
                 out.add(self.config.swarm.leader_id)
         for j, st in states.items():

@@ -27,7 +27,7 @@ from flight.link import FlightError, LinkConfig, SetpointStreamer, StreamerConfi
 from planner.config import SwarmConfig, load_swarm_config
 from planner.daemon import Daemon
 from planner.peers import Kind, PeerBus, zenoh_config
-from planner.peers.wire import Health, Mode
+from planner.peers.wire import Health
 from planner.ports import BusClock, VehicleTelemetry, WallClock
 
 __all__ = ["FlightLinkAdapter", "register", "cmd_run", "cmd_status", "status_table"]

@@ -9,13 +9,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pytest
-import zenoh
 
 from flight import protocol
 from planner.config import parse_swarm_config
 from planner.optimize import LocalPlanner, PlanResult, Role, SolveStatus
-from planner.peers import Health, Kind, LeaderTwist, Mode, Plan, State
+from planner.peers import Health, LeaderTwist, Mode, Plan
 from tests.daemon.helpers import ScriptedRadio, TrackingVehicle, WAIT_S
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from planner.peers import Mode
-from tests.daemon.helpers import (Hub, ScriptedRadio, TrackingVehicle, WAIT_S, leader_frame,
+from tests.daemon.helpers import (ScriptedRadio, TrackingVehicle, WAIT_S, leader_frame,
                                   write_config)
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -107,9 +107,11 @@ def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig)
         for v in ids[1:]:
             true0 = leader_frame(TRUE_POSES[1], TRUE_POSES[v])
             assert np.linalg.norm(np.asarray(X0[v][:3]) - true0[:3]) > 0.4
+        flying = (Mode.RUNNING, Mode.DEGRADED)
+        assert observer.wait_until(lambda: all(observer.latest_statuses()[v].mode in flying
+                                               for v in ids), 10.0), observer.latest_statuses()
         for vid in ids:
             st = observer.latest_statuses()[vid]
-            assert st.mode in (Mode.RUNNING, Mode.DEGRADED), (vid, st)
             # neighbours: fresh and within Du of the estimate (vehicles move: a subset)
             assert st.neighbour_ids and set(st.neighbour_ids) <= set(ids) - {vid}, st
         # cg-planner status sees every vehicle
