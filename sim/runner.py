@@ -569,6 +569,8 @@ class SitlRun:
     def _stop_daemons(self) -> None:
         self.phase = "stopping daemons"
         self._daemons_stopped = True
+        with self._lock:
+            self.modes_at_mission_end = {v: st.mode.value for v, st in self.statuses.items()}
         for d in self.daemons:
             if d.proc.poll() is None:
                 d.proc.send_signal(signal.SIGINT)
@@ -701,7 +703,7 @@ class SitlRun:
             "ranges_published": self.radio.stats.total,
             "clock_ticks": self.clock.step, "gate_stalls": self.progress_gate.stalls,
             "daemon_exit_codes": getattr(self, "exit_codes", {}),
-            "modes_at_end": {v: s.mode.value for v, s in self.statuses.items()},
+            "modes_at_mission_end": getattr(self, "modes_at_mission_end", {}),
             "wall_s": wall_s, "sim_s": float(tt[-1]),
             "mission_sim_s": cfg.duration_s,
         }
