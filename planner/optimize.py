@@ -45,7 +45,7 @@ import enum
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import casadi as ca
@@ -127,6 +127,7 @@ class PlannerConfig:
     collision_m: float = 1.0        # yl: minimum inter-robot distance (not given in the paper)
     keep_within_m: float = D_LOW_M  # spanning-tree edges stay within this distance
     max_wall_time_s: float = 0.5
+    relax_connectivity: bool = True   # on an infeasible solve, retry without the tree edges
     max_iter: int = 200
     tol: float = 1e-4
 
@@ -756,13 +757,27 @@ class LocalPlanner(_Solver):
 
         ``own_pose0``: (4,) own pose at t0 in that frame (x_hat_i; zeros for the leader).
         ``own_prior_info_z``: P~_i^-1 (followers).  ``initial``: initial guess (default:
-        the current plan shifted to the new horizon, else zero inputs).
+        the current plan shifted to the new horizon, else a slow circle).  An infeasible
+        problem with tree edges is retried once without them (``relax_connectivity``); the
+        result's message says so.
         """
         values, lbg = self.parameters(t0_s, horizon_s, own_pose0, own_prior_info_z, neighbours)
         guess = initial if initial is not None else self.current
         x0 = _flat(_initial_guess(self.cfg, t0_s, horizon_s, guess))
         p = self._scaled(self.built, x0, values)
         result, plans = self._run(self.built, x0, p, lbg, t0_s, horizon_s, 1, self.current, warm)
+        if result.status is SolveStatus.INFEASIBLE and self.cfg.relax_connectivity \
+                and any(nb.tree_edge for nb in neighbours):
+            # connectivity is a performance constraint, collision a safety one: rather than
+            # keep a plan that no longer fits the others', drop the tree edges and retry
+            n_con = self.cfg.n_samples - 1
+            relaxed = lbg.copy()
+            for k in range(len(neighbours)):
+                relaxed[(2 * k + 1) * n_con:(2 * k + 2) * n_con] = -np.inf
+            retry, plans = self._run(self.built, x0, p, relaxed, t0_s, horizon_s, 1,
+                                     self.current, False)
+            result = replace(retry, message=f"connectivity relaxed; {retry.message}",
+                             solve_time_s=result.solve_time_s + retry.solve_time_s)
         if plans:
             self.current = plans[0]
         return result

@@ -185,3 +185,21 @@ def test_bad_parameters_raise_value_error():
         planner.solve(0.0, TF, q[1], priors[1], nbrs * 2)
     with pytest.raises(ValueError, match="collision_m"):
         op.PlannerConfig(collision_m=6.0)
+
+
+def test_infeasible_connectivity_is_relaxed_but_collision_never_is():
+    q, plans = scenario(3)
+    nbrs, priors = follower_problem(q, plans)
+    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
+    # a tree-edge neighbour 6.5 m away: no input brings it within keep_within (5 m) by the
+    # first constrained sample (h/2 later), so the tree edge is dropped and the solve retried
+    far = q[1].copy()
+    far[0] += 6.5
+    res = planner.solve(0.0, TF, q[1], priors[1],
+                        [op.NeighbourInfo(0, far, None, nbrs[0].inv_noise, tree_edge=True)])
+    assert res.status.accepted and "connectivity relaxed" in res.message
+    strict = op.LocalPlanner(op.PlannerConfig(max_wall_time_s=20.0, relax_connectivity=False),
+                             op.Role.FOLLOWER, 2)
+    res = strict.solve(0.0, TF, q[1], priors[1],
+                       [op.NeighbourInfo(0, far, None, nbrs[0].inv_noise, tree_edge=True)])
+    assert not res.status.accepted
