@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean venv
+.PHONY: demo experiment test bench clean venv
 
 venv: $(STAMP)
 
@@ -15,7 +15,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/cg-sim experiment --robots 3 --quick --plots out/demo
+	$(BIN)/cg-sim run --robots 3 --out out/demo
+
+experiment: $(STAMP)
+	$(BIN)/cg-sim experiment --robots 3 --quick --plots out/experiment
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
