@@ -780,7 +780,25 @@ class LocalPlanner(_Solver):
                              solve_time_s=result.solve_time_s + retry.solve_time_s)
         if plans:
             self.current = plans[0]
+        elif self.current is not None and not self._clear_of_neighbours(
+                self.current, own_pose0, t0_s, horizon_s, values, len(neighbours)):
+            # the plan in force would bring the robot within yl of a neighbour's plan:
+            # brake (zero inputs) instead of flying it
+            self.current = InputSpline(t0_s, horizon_s, np.zeros((KAPPA, self.cfg.n_ctrl)),
+                                       self.cfg.degree)
+            result = replace(result, plan=self.current, kept_previous=False,
+                             message=f"{result.message}; previous plan unsafe: braking")
         return result
+
+    def _clear_of_neighbours(self, plan: InputSpline, own_pose0, t0_s: float, horizon_s: float,
+                             values: dict, n_neighbours: int) -> bool:
+        """True if ``plan`` keeps yl from every neighbour's predicted samples."""
+        own = predict_poses(own_pose0, plan, t0_s, horizon_s, self.cfg.n_steps)[1:, :3]
+        for k in range(n_neighbours):
+            nbr = np.asarray(values[f"pos{k}"])[1:]
+            if np.min(np.linalg.norm(own - nbr, axis=1)) < self.cfg.collision_m:
+                return False
+        return True
 
 
 class CentralPlanner(_Solver):

@@ -161,18 +161,6 @@ def test_timeout_keeps_previous_plan_and_says_so():
     assert res.kept_previous and res.plan is first.plan and hurried.current is first.plan
 
 
-def test_infeasible_problem_keeps_previous_plan():
-    q, plans = scenario(3)
-    nbrs, priors = follower_problem(q, plans)
-    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
-    first = planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
-    # a neighbour sitting on top of the robot: no input can clear yl within h/2
-    bad = [op.NeighbourInfo(2, q[1], None, nbrs[0].inv_noise)]
-    res = planner.solve(1.0, TF - 1.0, q[1], priors[1], bad)
-    assert not res.status.accepted
-    assert res.kept_previous and res.plan is first.plan
-
-
 def test_bad_parameters_raise_value_error():
     q, plans = scenario(0)
     nbrs, priors = follower_problem(q, plans)
@@ -203,3 +191,19 @@ def test_infeasible_connectivity_is_relaxed_but_collision_never_is():
     res = strict.solve(0.0, TF, q[1], priors[1],
                        [op.NeighbourInfo(0, far, None, nbrs[0].inv_noise, tree_edge=True)])
     assert not res.status.accepted
+
+
+def test_unsafe_previous_plan_is_replaced_by_braking():
+    q, plans = scenario(3)
+    nbrs, priors = follower_problem(q, plans)
+    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
+    # the plan in force flies straight at a hovering neighbour 3 m ahead (body x = world x
+    # for yaw 0); the neighbour is placed so the problem is infeasible (inside yl now)
+    pose = np.array([0.0, 0.0, 0.0, 0.0])
+    ahead = InputSpline(0.0, TF, np.vstack([np.full(CFG.n_ctrl, 1.0), np.zeros((3, CFG.n_ctrl))]))
+    planner.current = ahead
+    blocker = [op.NeighbourInfo(2, np.array([0.3, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise)]
+    res = planner.solve(0.0, TF, pose, priors[1], blocker)
+    assert not res.status.accepted
+    assert not res.kept_previous and "braking" in res.message
+    assert np.all(res.plan.control_points == 0.0)
