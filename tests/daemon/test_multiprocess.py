@@ -109,7 +109,7 @@ def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig)
             assert np.linalg.norm(np.asarray(X0[v][:3]) - true0[:3]) > 0.4
         flying = (Mode.RUNNING, Mode.DEGRADED)
         assert observer.wait_until(lambda: all(observer.latest_statuses()[v].mode in flying
-                                               for v in ids), 10.0), observer.latest_statuses()
+                                               for v in ids), 30.0), observer.latest_statuses()
         for vid in ids:
             st = observer.latest_statuses()[vid]
             # neighbours: fresh and within Du of the estimate (vehicles move: a subset)

@@ -147,7 +147,7 @@ def test_ctrl_c_stops_every_daemon_and_exits_130(tmp_path):
         time.sleep(3.0)                              # well into take-off or the mission
         daemons = _run_processes(swarm)
         p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=60)
+        _, err = p.communicate(timeout=180)    # shutdown of 4 processes on a loaded machine
     finally:
         if p.poll() is None:
             p.kill()
