@@ -263,7 +263,7 @@ def write_plots(series: dict, proto: Protocol, out_dir: str) -> list[str]:
         est = lead[:, None, :3] + np.einsum("kab,knb->kna", rot_z(lead[:, 3]), x_hat[:, :, :3])
         for i in range(true.shape[1]):
             line, = ax.plot(true[:, i, 0], true[:, i, 1], lw=1.5,
-                            color="tab:blue" if i == 0 else None, label=f"robot {i + 1}")
+                            color="k" if i == 0 else f"C{i}", label=f"robot {i + 1}" + (" (leader)" if i == 0 else ""))
             ax.plot(true[0, i, 0], true[0, i, 1], "o", color=line.get_color())
             if i > 0:
                 ax.plot(est[:, i - 1, 0], est[:, i - 1, 1], ":", color=line.get_color())
