@@ -89,7 +89,8 @@ class RunConfig:
     speed: float = 1.0               # lockstep: and at most this x real time (the solvers
                                      # run on wall time: a solve costs speed x its wall time)
     clock_period_s: float = 0.05     # = the daemons' EKF period Ts
-    stall_timeout_s: float = 10.0    # lockstep: a daemon silent this long (wall) is an error
+    stall_timeout_s: float = 60.0    # lockstep: a daemon silent this long (wall) is an error
+    # (an EKF batch re-solve with wrong-basin restarts has taken > 10 s on a loaded machine)
     startup_timeout_s: float = 120.0  # wall time for every daemon to appear on Zenoh
     radio: RadioConfig = field(default_factory=RadioConfig)
     replan_period_s: float = 1.0

@@ -292,11 +292,12 @@ def test_huge_payloads_are_cut_off_without_losing_the_link(net):
     raw = net.raw_session()
     pub = matched_publisher(raw, "cg/alpha/plan/3")
     pub.put(bytes(5000))            # over our 4096 B limit: counted, never copied or decoded
-    pub.put(bytes(200_000))         # over the embedded config's 64 KB: Zenoh drops it
-    pub.put(S.plan(vehicle_id=3, seq=1).encode())
+    pub.put(bytes(200_000))         # over the embedded config's 64 KB: Zenoh usually drops it,
+    pub.put(S.plan(vehicle_id=3, seq=1).encode())   # else it arrives and is counted oversized
     assert rx.wait_until(lambda: rx.latest_plan(3) is not None, WAIT_S)
     c = rx.counters()
-    assert c["plan.rejected.oversized"] == 1 and c["plan.received"] == 2
+    assert c["plan.rejected.oversized"] in (1, 2)
+    assert c["plan.received"] == 1 + c["plan.rejected.oversized"]   # only the valid plan kept
     assert raw.info.peers_zid() != []
 
 
