@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from flight import frames, protocol
+from flight.cli import positive_float
 from flight.protocol import Autopilot, mavlink2
 from flight.tlog import TlogError, iter_tlog_bytes, read_tlog
 from flight.transport import open_transport, parse_connection_string
@@ -529,16 +530,6 @@ def report_to_text(report: InspectReport) -> str:
 
 
 # --- CLI -----------------------------------------------------------------------------------
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return v
-
-
 def register(sub) -> None:
     """Add the ``inspect`` subcommand to a ``cg-flight`` subparsers object."""
     p = sub.add_parser("inspect", help="inspect MAVLink setpoints from a .tlog or a live link",
@@ -551,18 +542,18 @@ def register(sub) -> None:
     p.add_argument("--follow", action="store_true",
                    help="keep reading (live link, or a growing .tlog) and reprint the "
                         "report every --interval seconds until Ctrl-C or --duration")
-    p.add_argument("--duration", type=_positive_float, default=None,
+    p.add_argument("--duration", type=positive_float, default=None,
                    help="live/follow: stop after this many seconds (live default 5 s)")
-    p.add_argument("--interval", type=_positive_float, default=1.0,
+    p.add_argument("--interval", type=positive_float, default=1.0,
                    help="--follow: seconds between reports (default 1)")
     d = InspectLimits()
-    p.add_argument("--max-speed", type=_positive_float, default=d.max_speed_m_s,
+    p.add_argument("--max-speed", type=positive_float, default=d.max_speed_m_s,
                    help="bound on each velocity component, m/s (default 1, the paper's)")
-    p.add_argument("--max-yaw-rate", type=_positive_float, default=d.max_yaw_rate_rad_s,
+    p.add_argument("--max-yaw-rate", type=positive_float, default=d.max_yaw_rate_rad_s,
                    help="bound on |yaw rate|, rad/s (default 1, the paper's)")
-    p.add_argument("--min-rate", type=_positive_float, default=d.min_rate_hz,
+    p.add_argument("--min-rate", type=positive_float, default=d.min_rate_hz,
                    help="lowest acceptable setpoint rate, Hz (default 2, PX4's)")
-    p.add_argument("--max-gap", type=_positive_float, default=d.max_gap_s,
+    p.add_argument("--max-gap", type=positive_float, default=d.max_gap_s,
                    help="longest acceptable interval between setpoints, s (default 0.5)")
     p.set_defaults(func=run)
 

@@ -11,25 +11,15 @@ acknowledged (one clear line on stderr); 2 bad input (malformed connection strin
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
+from flight.cli import positive_float
 from flight.link import CommandError, FlightError, LinkConfig, VehicleLink
 from flight.protocol import mavlink2
 from flight.signing import SigningConfig
 
 __all__ = ["register", "run"]
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
-    return v
 
 
 def register(sub) -> None:
@@ -39,9 +29,9 @@ def register(sub) -> None:
     p.add_argument("connection", metavar="CONNECTION",
                    help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or serial:DEV[:BAUD]")
     p.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
-    p.add_argument("--timeout", type=_positive_float, default=5.0,
+    p.add_argument("--timeout", type=positive_float, default=5.0,
                    help="seconds to wait for the heartbeat (default 5)")
-    p.add_argument("--ack-timeout", type=_positive_float, default=1.0,
+    p.add_argument("--ack-timeout", type=positive_float, default=1.0,
                    help="seconds to wait for each COMMAND_ACK (default 1)")
     p.add_argument("--retries", type=int, default=2, help="command resends (default 2)")
     p.add_argument("--key", default=None, help="MAVLink 2 signing key file (default: unsigned)")

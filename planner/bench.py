@@ -602,7 +602,7 @@ def markdown(report: dict) -> str:
                                ("warm", "warm re-solve (+1 s)")):
                 out.append(solve_rows(f"{r['neighbours']} nbrs, {label}", r[key]))
         out.append("")
-        out += [f"Problem build (first use of a shape, both IPOPT instances): "
+        out += ["Problem build (first use of a shape, both IPOPT instances): "
                 + ", ".join(f"{r['neighbours']} neighbours {r['build_s']:.2f} s" for r in report["local"])
                 + ". Solves over the planner's default 0.5 s cap: "
                 + ", ".join(f"{r['neighbours']} nbrs cold {r['over_default_cap']['cold']}, "

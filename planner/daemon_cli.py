@@ -11,10 +11,8 @@ This is the edge of the planner: it may import ``flight`` (pymavlink) and ``plan
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import math
 import signal
 import sys
 import threading
@@ -24,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from flight.link import FlightError, LinkConfig, SetpointStreamer, StreamerConfig, VehicleLink
+from flight.cli import positive_float
 from planner.config import SwarmConfig, load_swarm_config
 from planner.daemon import Daemon
 from planner.peers import Kind, PeerBus, zenoh_config
@@ -215,13 +214,6 @@ def _add_zenoh(p) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint")
 
 
-def _positive(v: str) -> float:
-    x = float(v)
-    if not (math.isfinite(x) and x > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {v}")
-    return x
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser("run", help="run one vehicle's planner daemon")
     p.add_argument("--id", type=int, required=True, help="vehicle id (1 = leader by default)")
@@ -241,7 +233,7 @@ def register(subparsers) -> None:
     s.add_argument("--swarm", required=True)
     s.add_argument("--once", action="store_true", help="one snapshot, then exit")
     s.add_argument("--json", action="store_true", help="JSON lines instead of a table")
-    s.add_argument("--interval", type=_positive, default=2.0, help="refresh period, s")
+    s.add_argument("--interval", type=positive_float, default=2.0, help="refresh period, s")
     s.add_argument("--log-level", default="WARNING")
     _add_zenoh(s)
     s.set_defaults(func=_with_logging(cmd_status))

@@ -137,7 +137,6 @@ def run_decentralized(rng, q0, inputs, config: EstimationConfig, x0_hat=None,
     dt = config.ts_s
     _, x_true = simulate_truth(q0, inputs, dt)
     n_f = x_true.shape[1]
-    n = n_f + 1
     if x0_hat is None:
         x0_hat = x_true[0] + rng.normal(size=(n_f, KAPPA)) * np.sqrt(np.asarray(config.p0_diag))
     q_all = propagate_global(q0, inputs, dt)

@@ -511,7 +511,6 @@ def _build_local(cfg: PlannerConfig, role: Role, n_slots: int, objective: Object
     quad_w = ca.DM(simpson_weights(cfg.n_steps, 1.0)) * h
     nbr_pos = [tuple(s["pos"][:, k] for k in range(3)) for s in slots]
     ref = (pose0[0], pose0[1], pose0[2], pose0[3])
-    actives = [s["active"] for s in slots]
 
     def assemble(samples):
         own_pos = samples[0][:3]

@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from flight.cli import int_at_least
 from planner.model import D_UP_M, is_connected, leader_frame_state, rot_z, sensing_graph
 from planner.optimize import PlannerConfig
 from planner.spline import InputSpline
@@ -318,26 +319,16 @@ def _metrics_arg(text: str) -> tuple[str, ...]:
     return items
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError("must be >= 1")
-    return v
-
-
 def register(sub) -> None:
     p = sub.add_parser("experiment", help="Monte Carlo reproduction of the paper's tables",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robots", type=int, choices=(3, 8), default=3)
     p.add_argument("--metrics", type=_metrics_arg, default=None,
                    help="comma list of random,lambda_min,same,trace (default: all)")
-    p.add_argument("--configs", type=_positive_int, default=4)
-    p.add_argument("--paths", type=_positive_int, default=10)
-    p.add_argument("--inits", type=_positive_int, default=10)
-    p.add_argument("--jobs", type=_positive_int, default=1)
+    p.add_argument("--configs", type=int_at_least(1), default=4)
+    p.add_argument("--paths", type=int_at_least(1), default=10)
+    p.add_argument("--inits", type=int_at_least(1), default=10)
+    p.add_argument("--jobs", type=int_at_least(1), default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--replan-period", type=float, default=None, metavar="S",
                    help="replanning period T_r in s (default 3)")

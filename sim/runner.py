@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from flight import frames
+from flight.cli import int_at_least, positive_float
 from flight.link import FlightError, LinkConfig, VehicleLink
 from flight.protocol import mavlink2
 from flight.tlog import TlogWriter
@@ -799,40 +800,20 @@ def _bar(stream):
     return show
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError("must be >= 0")
-    return v
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "run", help="SITL run: MuJoCo world + one cg-planner daemon per vehicle, recorded",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robots", type=int, default=3, help="number of vehicles, 2..8 (default 3)")
-    p.add_argument("--duration", type=_positive, default=15.0,
+    p.add_argument("--duration", type=positive_float, default=15.0,
                    help="mission length after the hand-over, simulated s (default 15)")
     p.add_argument("--metric", choices=("same", "trace"), default="same")
-    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--out", default="out/sitl", help="output directory (default out/sitl)")
     p.add_argument("--realtime", action="store_true",
                    help="daemons on wall clocks, simulation paced to real time "
                         "(default: lockstep on the simulation clock)")
-    p.add_argument("--speed", type=_positive, default=1.0,
+    p.add_argument("--speed", type=positive_float, default=1.0,
                    help="lockstep: at most this x real time (default 1; the daemons' solvers "
                         "run on wall time)")
     p.add_argument("--json", metavar="FILE", help="write the record and summary as JSON")
