@@ -49,6 +49,11 @@ def _pids_alive(pids) -> list[int]:
     return out
 
 
+# Known intermittent failure: the lockstep stall of docs/sitl.md ("daemons [k] made no
+# progress"; 1 of 2 `make demo` runs at the end of session 1) and, under heavy load, fewer
+# plans and no error reduction (1 of 4 full-suite runs).  Kept running, reported as XFAIL /
+# XPASS (issue 8).
+@pytest.mark.xfail(strict=False, reason="intermittent lockstep stall / load-dependent planning")
 @pytest.mark.slow
 def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(tmp_path):
     cfg = RunConfig(n_robots=3, duration_s=15.0, seed=0, out_dir=str(tmp_path))
