@@ -806,6 +806,16 @@ class _FilterBase:
         for s in statuses:
             self.counters[s] += 1
 
+    def _predict_step(self, step_fn: "ZohGroupStep", Q: np.ndarray, dt: float) -> bool:
+        """Propagate x and P through one ZOH step (Jacobian at the first-estimate
+        linearization point when there is one)."""
+        x_next, F = step_fn(self.x)
+        x_lin_next = None
+        if self._x_lin is not None:
+            x_lin_next, F = step_fn(self._x_lin)
+        x_new, P_new = predict(self.x, self.P, x_next, F, Q)
+        return self._predict_checked(x_new, P_new, dt, step_fn, Q, x_lin_next)
+
     def _predict_checked(self, x_new: np.ndarray, P_new: np.ndarray, dt: float,
                          step_fn, Q, x_lin_next=None) -> bool:
         if not (np.all(np.isfinite(x_new)) and is_spd(P_new)):
@@ -1028,14 +1038,8 @@ class DecentralizedEKF(_FilterBase):
         u_leader = np.asarray(u_leader, dtype=float)
         if not (dt > 0 and math.isfinite(dt) and np.all(np.isfinite(u_i)) and np.all(np.isfinite(u_leader))):
             return False
-        Q = self.config.q_robot(dt)
-        step_fn = ZohGroupStep(np.stack([u_leader, u_i]), dt)
-        x_next, F = step_fn(self.x)
-        x_lin_next = None
-        if self._x_lin is not None:
-            x_lin_next, F = step_fn(self._x_lin)
-        x_new, P_new = predict(self.x, self.P, x_next, F, Q)
-        return self._predict_checked(x_new, P_new, dt, step_fn, Q, x_lin_next)
+        return self._predict_step(ZohGroupStep(np.stack([u_leader, u_i]), dt),
+                                  self.config.q_robot(dt), dt)
 
     def update(self, measurements: Sequence[RangeMeasurement]) -> UpdateResult:
         """Iterated update with the ranges of one time step (see the class docstring)."""
@@ -1191,13 +1195,7 @@ class CentralizedEKF(_FilterBase):
                 or not (dt > 0 and math.isfinite(dt)):
             return False
         Q = self._Q if dt_s is None else np.kron(np.eye(self.n_robots - 1), self.config.q_robot(dt))
-        step_fn = ZohGroupStep(inputs, dt)
-        x_next, F = step_fn(self.x)
-        x_lin_next = None
-        if self._x_lin is not None:
-            x_lin_next, F = step_fn(self._x_lin)
-        x_new, P_new = predict(self.x, self.P, x_next, F, Q)
-        return self._predict_checked(x_new, P_new, dt, step_fn, Q, x_lin_next)
+        return self._predict_step(ZohGroupStep(inputs, dt), Q, dt)
 
     def update(self, pairs, ranges_m, t_s: float | None = None) -> UpdateResult:
         """Iterated update with the ranges of one step.

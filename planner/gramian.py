@@ -229,7 +229,7 @@ def diagonal_block(pos_i, ref_i, neighbour_positions: Sequence, quad_w, inv_nois
 
 
 def _columns(poses):
-    """(S, 4) numpy poses -> ((x, y, z) columns, pose at ...)."""
+    """(S, 4) numpy poses -> their (x, y, z) columns."""
     return tuple(poses[:, k] for k in range(3))
 
 

@@ -201,8 +201,6 @@ class PlanResult:
     solve_time_s: float
     kept_previous: bool
     message: str = ""
-    lam_x: np.ndarray | None = field(default=None, repr=False)
-    lam_g: np.ndarray | None = field(default=None, repr=False)
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -27,7 +27,8 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from flight.cli import int_at_least
-from planner.model import D_UP_M, is_connected, leader_frame_state, rot_z, sensing_graph
+from planner.model import (D_UP_M, is_connected, leader_frame_state, propagate_global,
+                           rigidity_eigenvalue, rot_z, sensing_graph)
 from planner.optimize import PlannerConfig
 from planner.spline import InputSpline
 from sim.kinematic import METRICS, EpisodeConfig, plan_episode, replay
@@ -152,7 +153,6 @@ def _task(args):
         planned = plan_episode(q0, plans, metric, inits[0], noise_rng, proto.episode)
         inputs = planned.inputs
     plan_s = time.perf_counter() - start
-    from planner.model import propagate_global, rigidity_eigenvalue
     true = propagate_global(q0, inputs, proto.episode.ts_s)
     n = proto.n_robots
     iu = np.triu_indices(n, 1)

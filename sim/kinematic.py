@@ -13,7 +13,6 @@ conditions (Section VI of the paper), so planning and replaying are separate.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +22,7 @@ from planner import optimize as op
 from planner.estimation import (CentralizedEKF, DecentralizedEKF, EstimationConfig,
                                 RangeMeasurement)
 from planner.model import D_LOW_M, D_UP_M, KAPPA, leader_frame_state, propagate_global, \
-    rigidity_eigenvalue, wrap_angle
+    wrap_angle
 from planner.spline import InputSpline
 
 __all__ = ["EpisodeConfig", "PlannedEpisode", "Replay", "measure_ranges", "plan_episode",
@@ -86,9 +85,6 @@ class PlannedEpisode:
     true_poses: np.ndarray             # (K+1, N, 4)
     solve_times_s: list[float]
     solve_status: dict[str, int]
-    min_distance_m: float
-    min_rigidity: float
-    rigidity: np.ndarray               # (K+1,) rigidity eigenvalue along the true trajectory
 
 
 @dataclass
@@ -108,7 +104,7 @@ def _decentralized_filters(x0_hat, cfg: EpisodeConfig):
     return {i: DecentralizedEKF(i, x0_hat[i - 1], config=est) for i in range(1, x0_hat.shape[0] + 1)}
 
 
-def _step_filters(filters, u, ranges, n):
+def _step_filters(filters, u, ranges):
     """Predict every follower, then update with the ranges that involve it (neighbours'
     predicted estimates, Remark 1: the leader's current twist only)."""
     for i, f in filters.items():
@@ -217,13 +213,8 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
             ekf.predict(u)
             _central_update(ekf, ranges)
         else:
-            _step_filters(filters, u, ranges, n)
-    dist = np.linalg.norm(true[:, :, None, :3] - true[:, None, :, :3], axis=-1)
-    iu = np.triu_indices(n, 1)
-    rig = np.array([rigidity_eigenvalue(true[k, :, :3], cfg.d_low_m, cfg.d_up_m)
-                    for k in range(0, k_steps + 1)])
-    return PlannedEpisode(metric, inputs, true, solve_times, status,
-                          float(dist[:, iu[0], iu[1]].min()), float(rig.min()), rig)
+            _step_filters(filters, u, ranges)
+    return PlannedEpisode(metric, inputs, true, solve_times, status)
 
 
 def replay(q0, inputs, x0_hat, rng, cfg: EpisodeConfig, fully_connected: bool,
@@ -253,7 +244,7 @@ def replay(q0, inputs, x0_hat, rng, cfg: EpisodeConfig, fully_connected: bool,
             ekf.predict(inputs[k])
             _central_update(ekf, ranges)
         else:
-            _step_filters(filters, inputs[k], ranges, n)
+            _step_filters(filters, inputs[k], ranges)
         xh, p = state()
         lam[k + 1], x_hat[k + 1] = np.linalg.eigvalsh(p)[-1], xh
     err = x_hat[-1] - x_true[-1]
@@ -262,8 +253,3 @@ def replay(q0, inputs, x0_hat, rng, cfg: EpisodeConfig, fully_connected: bool,
     return Replay(float(lam[-1]), float(np.trace(p)), float(np.sqrt(np.mean(e * e))),
                   float(e @ np.linalg.solve(p, e)), lam, x_hat)
 
-
-def timed(fn, *args, **kwargs):
-    start = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - start
