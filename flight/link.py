@@ -40,7 +40,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Generic, TypeVar
 
@@ -69,6 +69,7 @@ __all__ = [
     "LandedState",
     "TelemetrySnapshot",
     "LinkStats",
+    "RX_REJECT_REASONS",
     "StreamerConfig",
     "StreamStatus",
     "Setpoint",
@@ -328,15 +329,42 @@ class VehicleInfo:
     mavlink_version: int
 
 
+#: Why the receive path refused a decoded packet or bytes (keys of ``LinkStats.rejected``).
+RX_REJECT_REASONS = (
+    "non_finite",             # NaN/inf in a telemetry field we use, or in a value derived from it
+    "bad_value",              # ODOMETRY with an unusable quaternion or an unsupported frame
+    "other_component",        # from the vehicle's system but not its autopilot component
+    "not_vehicle_heartbeat",  # a heartbeat of the vehicle's system that is not an autopilot's
+    "truncated_datagram",     # a datagram ending in a partial frame (its bytes are dropped)
+    "ack_overflow",           # more unclaimed COMMAND_ACKs than ACK_QUEUE_SIZE: oldest dropped
+    "parser_error",           # the MAVLink codec raised (never seen; guarded all the same)
+    "handler_error",          # a message handler raised (a bug; logged with its traceback)
+)
+
+#: Unclaimed COMMAND_ACKs kept for a command in flight; beyond this the oldest is dropped.
+ACK_QUEUE_SIZE = 32
+
+
 @dataclass(frozen=True)
 class LinkStats:
-    """Traffic counters."""
+    """Traffic counters.
+
+    ``bad_packets`` counts what the codec could not decode (bad CRC, bad prefix, unknown
+    message, failed or missing signature: ``signing`` says which); ``ignored_other_system``
+    traffic of other system ids; ``rejected`` the decoded packets (or datagram bytes) the
+    receive path refused, per reason of :data:`RX_REJECT_REASONS` (absent reasons are 0).
+    """
 
     packets_sent: int
     packets_received: int
     bad_packets: int
     ignored_other_system: int
     signing: SigningStats | None
+    rejected: dict[str, int] = field(default_factory=dict)
+
+
+def _finite(*values) -> bool:
+    return all(math.isfinite(v) for v in values)
 
 
 class _Slot:
@@ -416,6 +444,7 @@ class VehicleLink:
         self._packets_received = 0
         self._bad_packets = 0
         self._ignored_other = 0
+        self._rejected: dict[str, int] = {}
 
     # -- lifecycle --
     @property
@@ -542,8 +571,17 @@ class VehicleLink:
             self._stop.wait(period)
 
     # -- receiving --
+    def _reject(self, reason: str, detail: str = "") -> None:
+        with self._cond:  # an RLock: also taken by _handle and stats()
+            n = self._rejected.get(reason, 0)
+            self._rejected[reason] = n + 1
+        # the first of each reason at WARNING, the rest at DEBUG: a flood cannot flood the log
+        log.log(logging.WARNING if n == 0 else logging.DEBUG,
+                "vehicle %d: rejected (%s) %s", self.config.target_system, reason, detail)
+
     def _receive_loop(self) -> None:
         transport, mav = self._transport, self._mav
+        datagrams = transport.datagram
         while not self._stop.is_set():
             try:
                 data = transport.recv(0.05)
@@ -551,14 +589,31 @@ class VehicleLink:
                 if self._stop.is_set():
                     return
                 continue
-            for m in protocol.parse_datagram(mav, data):
-                if m.get_type() == "BAD_DATA":
-                    self._bad_packets += 1
-                    continue
-                try:
-                    self._handle(m)
-                except Exception:  # a handler bug must not kill the link
-                    log.exception("error handling %s", m.get_type())
+            if not data:
+                continue
+            try:
+                for m in protocol.parse_datagram(mav, data):
+                    if m.get_type() == "BAD_DATA":
+                        self._bad_packets += 1
+                        continue
+                    try:
+                        self._handle(m)
+                    except Exception:  # a handler bug must not kill the link
+                        self._reject("handler_error", m.get_type())
+                        log.exception("error handling %s", m.get_type())
+            except Exception:  # nor may a codec bug
+                self._reject("parser_error", f"{len(data)} B datagram")
+                log.exception("MAVLink codec failed on a %d B datagram", len(data))
+                protocol.discard_partial_frame(mav)
+                continue
+            # A frame never spans UDP datagrams: a partial frame left at the end of one would
+            # otherwise swallow the genuine packets at the start of the next.
+            if datagrams:
+                left = protocol.discard_partial_frame(mav)
+                if left:
+                    self._reject("truncated_datagram", f"{left} B of a partial frame dropped")
+            else:
+                protocol.compact_parser(mav)
 
     def _handle(self, msg) -> None:
         now = self.clock()
@@ -574,20 +629,21 @@ class VehicleLink:
             if mtype == "HEARTBEAT":
                 self._on_heartbeat(msg, comp, now)
             elif self._target_component is not None and comp != self._target_component:
-                pass
+                self._reject("other_component", f"{mtype} from component {comp}")
             elif mtype == "COMMAND_ACK":
+                if len(self._acks) >= ACK_QUEUE_SIZE:
+                    del self._acks[0]
+                    self._reject("ack_overflow", f"ACK of command {msg.command}")
                 self._acks.append(msg)
             elif mtype == "ATTITUDE":
-                att = Attitude(msg.roll, msg.pitch, msg.yaw)
-                self._attitude.set(att, now)
-                psi_dot_ned = frames.euler_yaw_rate(msg.roll, msg.pitch, msg.pitchspeed,
-                                                    msg.yawspeed)
-                self._yaw_rate.set(-psi_dot_ned, now)
+                self._on_attitude(msg, now)
             elif mtype == "LOCAL_POSITION_NED":
                 att = self._attitude.value
-                if att is not None:
+                if not _finite(msg.vx, msg.vy, msg.vz):
+                    self._reject("non_finite", "LOCAL_POSITION_NED velocity")
+                elif att is not None:
                     v = frames.ned_to_heading_frd([msg.vx, msg.vy, msg.vz], att.yaw_ned_rad)
-                    self._vel.set(tuple(float(x) for x in frames.frd_to_flu(v)), now)
+                    self._set_velocity(frames.frd_to_flu(v), now, mtype)
             elif mtype == "ODOMETRY":
                 self._on_odometry(msg, now)
             elif mtype == "EXTENDED_SYS_STATE":
@@ -601,11 +657,13 @@ class VehicleLink:
 
     def _on_heartbeat(self, msg, comp: int, now: float) -> None:
         if not protocol.is_vehicle_heartbeat(msg):
+            self._reject("not_vehicle_heartbeat", f"type {msg.type} autopilot {msg.autopilot}")
             return
         if self._target_component is None:
             self._target_component = comp
             log.info("vehicle %d: autopilot component %d", msg.get_srcSystem(), comp)
         elif comp != self._target_component:
+            self._reject("other_component", f"HEARTBEAT from component {comp}")
             return
         flavour = protocol.autopilot_from_heartbeat(msg.autopilot)
         if self._vehicle is None or self._vehicle.autopilot is not flavour:
@@ -615,23 +673,45 @@ class VehicleLink:
         self._armed.set(bool(msg.base_mode & protocol.MAV_MODE_FLAG_SAFETY_ARMED), now)
         self._mode.set(protocol.mode_name(flavour, msg.custom_mode), now)
 
+    def _on_attitude(self, msg, now: float) -> None:
+        if not _finite(msg.roll, msg.pitch, msg.yaw, msg.pitchspeed, msg.yawspeed):
+            self._reject("non_finite", "ATTITUDE")
+            return
+        psi_dot_ned = frames.euler_yaw_rate(msg.roll, msg.pitch, msg.pitchspeed, msg.yawspeed)
+        if not math.isfinite(psi_dot_ned):
+            self._reject("non_finite", "ATTITUDE: yaw-angle rate at pitch +-90 deg")
+            return
+        self._attitude.set(Attitude(float(msg.roll), float(msg.pitch), float(msg.yaw)), now)
+        self._yaw_rate.set(-psi_dot_ned, now)
+
+    def _set_velocity(self, v_flu, now: float, source: str) -> None:
+        v = tuple(float(x) for x in v_flu)
+        if not _finite(*v):  # finite inputs can still overflow
+            self._reject("non_finite", f"{source}: velocity overflows")
+            return
+        self._vel.set(v, now)
+
     def _on_odometry(self, msg, now: float) -> None:
         v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
         if not np.all(np.isfinite(v)):
+            self._reject("non_finite", "ODOMETRY velocity")
             return
         try:
             rot = frames.rotation_from_quaternion(msg.q)
-        except ValueError:
+        except ValueError as exc:
+            reason = "non_finite" if "finite" in str(exc) else "bad_value"
+            self._reject(reason, f"ODOMETRY quaternion: {exc}")
             return
         if msg.child_frame_id == protocol.FRAME_BODY_FRD:
             v_ned = rot @ v
         elif msg.child_frame_id == protocol.FRAME_LOCAL_NED:
             v_ned = v
         else:
+            self._reject("bad_value", f"ODOMETRY child frame {msg.child_frame_id}")
             return
         yaw_ned = math.atan2(rot[1, 0], rot[0, 0])
         v_heading = frames.ned_to_heading_frd(v_ned, yaw_ned)
-        self._vel.set(tuple(float(x) for x in frames.frd_to_flu(v_heading)), now)
+        self._set_velocity(frames.frd_to_flu(v_heading), now, "ODOMETRY")
 
     # -- queries --
     @property
@@ -663,8 +743,10 @@ class VehicleLink:
 
     def stats(self) -> LinkStats:
         """Traffic and signing counters (the signing stats object is live)."""
+        with self._cond:
+            rejected = dict(self._rejected)
         return LinkStats(self._packets_sent, self._packets_received, self._bad_packets,
-                         self._ignored_other, self._signing_stats)
+                         self._ignored_other, self._signing_stats, rejected)
 
     def wait_telemetry(self, predicate: Callable[[TelemetrySnapshot], bool],
                        timeout_s: float) -> TelemetrySnapshot:

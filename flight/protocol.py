@@ -395,3 +395,30 @@ def parse_datagram(codec, data: bytes | None):
         if m is None:
             return
         yield m
+
+
+def discard_partial_frame(codec) -> int:
+    """Drop whatever a pymavlink ``codec`` holds of an incomplete frame; return its size in B.
+
+    For datagram links (UDP) only: a frame never spans two datagrams, so bytes left after
+    :func:`parse_datagram` are a truncated or hostile frame whose claimed length would
+    otherwise swallow the start of the next datagram.  (pymavlink keeps them in ``buf``
+    from ``buf_index`` on and remembers the length it expects in ``expected_length``.)
+    """
+    left = codec.buf_len()
+    codec.buf = bytearray()
+    codec.buf_index = 0
+    codec.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    return left
+
+
+def compact_parser(codec, threshold_bytes: int = 4096) -> None:
+    """Free the bytes a pymavlink ``codec`` has already parsed (stream links).
+
+    pymavlink 2.4.50 empties its buffer only when nothing is left in it, so on a stream
+    that always ends mid-frame (TCP, serial; or garbage ending in a frame header) the
+    consumed prefix grows without bound.  Keeps the unparsed tail.
+    """
+    if codec.buf_index > threshold_bytes:
+        del codec.buf[:codec.buf_index]
+        codec.buf_index = 0

@@ -115,6 +115,9 @@ class Transport:
     """
 
     local_address: tuple[str, int] | None = None
+    #: True if every recv() returns one whole datagram (UDP): a MAVLink frame never spans
+    #: two, so the receiver drops a partial frame left at the end of one.
+    datagram: bool = False
 
     def __init__(self) -> None:
         self._send_lock = threading.Lock()
@@ -135,6 +138,8 @@ class Transport:
 
 
 class _UdpTransport(Transport):
+    datagram = True
+
     def __init__(self, ep: Endpoint) -> None:
         super().__init__()
         try:
