@@ -623,6 +623,11 @@ class VehicleLink:
         if msg.get_srcSystem() != self.config.target_system:
             self._ignored_other += 1
             return
+        # Only the vehicle's system (signed, when signing is on: else the codec gave BAD_DATA)
+        # may choose where a udpin link replies.
+        transport = self._transport
+        if transport is not None:
+            transport.accept_peer()
         mtype = msg.get_type()
         comp = msg.get_srcComponent()
         with self._cond:

@@ -2,7 +2,8 @@
 
 Accepted strings (pymavlink/MAVProxy syntax):
 
-- ``udpin:HOST:PORT`` (alias ``udp:``): bind and listen; replies go to the last sender.
+- ``udpin:HOST:PORT`` (alias ``udp:``): bind and listen; replies go to the last sender
+  whose datagram the link accepted as the vehicle's (:meth:`Transport.accept_peer`).
   This is how an offboard computer meets PX4 SITL (``udpin:127.0.0.1:14540``).
   Port 0 binds an ephemeral port (tests); :attr:`Transport.local_address` tells which.
 - ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral port, receive replies there.
@@ -119,6 +120,14 @@ class Transport:
     #: two, so the receiver drops a partial frame left at the end of one.
     datagram: bool = False
 
+    def accept_peer(self) -> None:
+        """Reply to the sender of the datagram just received (``udpin`` only; else no-op).
+
+        The link calls it once that datagram carried a packet of the vehicle's system (and a
+        valid signature when signing is on), so a stranger's datagram cannot redirect our
+        heartbeats, commands and setpoints.
+        """
+
     def __init__(self) -> None:
         self._send_lock = threading.Lock()
         self.bytes_dropped_no_peer = 0
@@ -150,6 +159,7 @@ class _UdpTransport(Transport):
         family, _, _, _, addr = infos[0]
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         self._peer = None
+        self._last_sender = None
         self._listen = ep.kind == "udpin"
         try:
             if self._listen:
@@ -182,8 +192,12 @@ class _UdpTransport(Transport):
         except OSError:
             return b""
         if self._listen:
-            self._peer = addr
+            self._last_sender = addr
         return data
+
+    def accept_peer(self) -> None:
+        if self._listen and self._last_sender is not None:
+            self._peer = self._last_sender
 
     def close(self) -> None:
         self._sock.close()

@@ -39,21 +39,31 @@ def test_malformed_connection_strings(text, match):
         parse_connection_string(text)
 
 
-def test_udpin_replies_to_last_sender_and_udpout_reaches_it():
+def test_udpin_replies_to_the_accepted_sender_and_udpout_reaches_it():
     server = open_transport("udpin:127.0.0.1:0")
     host, port = server.local_address
     client = open_transport(f"udpout:127.0.0.1:{port}")
+    stranger = open_transport(f"udpout:127.0.0.1:{port}")
     try:
         server.send(b"dropped")                 # no peer yet: counted, not sent
         assert server.bytes_dropped_no_peer == 7
         client.send(b"hello")
         assert server.recv(1.0) == b"hello"
+        server.send(b"dropped")                 # received, but not accepted as the peer yet
+        assert server.bytes_dropped_no_peer == 14
+        server.accept_peer()                    # the link does this for the vehicle's packets
         server.send(b"world")
         assert client.recv(1.0) == b"world"
+        stranger.send(b"junk")                  # a datagram the link does not accept...
+        assert server.recv(1.0) == b"junk"
+        server.send(b"still yours")             # ...does not redirect the replies
+        assert client.recv(1.0) == b"still yours"
+        assert stranger.recv(0.05) == b""
         assert server.recv(0.01) == b""        # timeout returns empty
     finally:
         server.close()
         client.close()
+        stranger.close()
 
 
 def test_tcp_client():
