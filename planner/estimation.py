@@ -77,6 +77,7 @@ __all__ = [
     "joseph_update",
     "iterated_update",
     "is_spd",
+    "BatchHistory",
     "batch_map",
     "ci_weight",
     "nees",
@@ -356,7 +357,7 @@ class ZohGroupStep:
     :func:`planner.model.leader_frame_step` robot by robot.
     """
 
-    __slots__ = ("n_f", "d_i", "d_1", "rt", "dyaw", "_one")
+    __slots__ = ("n_f", "d_i", "d_1", "rt", "turn", "dyaw", "_one")
 
     def __init__(self, inputs, dt_s: float):
         inputs = np.asarray(inputs, dtype=float)
@@ -364,7 +365,8 @@ class ZohGroupStep:
         self.n_f = u_f.shape[0]
         self.d_i = np.stack(zoh_body_displacement(u_f[:, 0], u_f[:, 1], u_f[:, 2], u_f[:, 3], dt_s), axis=1)
         self.d_1 = np.array(zoh_body_displacement(u_1[0], u_1[1], u_1[2], u_1[3], dt_s), dtype=float)
-        self.rt = rot_z(u_1[3] * dt_s).T
+        self.turn = float(u_1[3] * dt_s)
+        self.rt = rot_z(self.turn).T
         self.dyaw = (u_f[:, 3] - u_1[3]) * dt_s
         self._one = None
         if self.n_f == 1:
@@ -535,16 +537,163 @@ def iterated_update(x, P, z, h_fn: Callable[[np.ndarray], tuple[np.ndarray, np.n
     return x_k, P_post, done
 
 
-@dataclass
-class _Event:
-    """One entry of a filter's history: a prediction or a set of screened measurements."""
+class BatchHistory:
+    """The filter's history since its start, as arrays, for :func:`batch_map`.
 
-    step_fn: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
-    Q: np.ndarray | None = None
-    z: np.ndarray | None = None
-    h_fn: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
-    R: np.ndarray | None = None      # (m, m)
-    W: np.ndarray | None = None      # cached inverse Cholesky factor of R
+    Predictions are stored as the input-only parts of their ZOH steps (body displacements
+    ``D_i`` of the followers and ``D_1`` of the leader, the leader's turn ``w_1 dt``, the
+    relative yaw increments) and their ``Q``; each set of screened ranges as its rows
+    ``d_r = || sum_f S[r, f] 1p_f(t_k) + c_r || + nu``, ``nu ~ N(0, R)`` (``S`` the signed
+    follower incidence of :func:`pair_selection`, ``c`` a known offset: minus the neighbour's
+    broadcast position for a decentralized neighbour range, zero otherwise), with ``k`` the
+    number of predictions before it.
+    """
+
+    def __init__(self, n_followers: int):
+        self.n_f = int(n_followers)
+        self.d_i: list[np.ndarray] = []      # per step (n_f, 3)
+        self.d_1: list[np.ndarray] = []      # per step (3,)
+        self.turn: list[float] = []          # per step, leader turn w_1 dt, rad
+        self.dyaw: list[np.ndarray] = []     # per step (n_f,), (w_i - w_1) dt, rad
+        self.Q: list[np.ndarray] = []        # per step (n, n)
+        self.events: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.turn)
+
+    def add_step(self, step: "ZohGroupStep", Q: np.ndarray) -> None:
+        self.d_i.append(step.d_i)
+        self.d_1.append(step.d_1)
+        self.turn.append(step.turn)
+        self.dyaw.append(step.dyaw)
+        self.Q.append(Q)
+
+    def add_ranges(self, S, c, z, R) -> None:
+        """Ranges measured after the last prediction: S (m, n_f), c (m, 3), z (m,), R (m, m)."""
+        self.events.append((self.n_steps, np.asarray(S, dtype=float), np.asarray(c, dtype=float),
+                            np.asarray(z, dtype=float), np.asarray(R, dtype=float)))
+
+
+class _BatchProblem:
+    """:class:`BatchHistory` compiled for evaluation at any x(t0) in closed form.
+
+    Closed form of the ZOH dynamics of eq. (2) (:func:`planner.model.leader_frame_step`,
+    ``1p' = R_z(w_1 dt)^T (1p + R_z(1psi) D_i - D_1)``, ``1psi' = 1psi + (w_i - w_1) dt``): with
+    the leader's accumulated turn ``theta_k = sum_{m<k} w_1 dt`` and ``c_k = sum_{m<k} dyaw_m``,
+
+        1psi(t_k) = 1psi(t0) + c_k,
+        1p(t_k) = R_z(theta_k)^T (1p(t0) + R_z(1psi(t0)) a_k - b_k),
+        a_k = sum_{m<k} R_z(theta_m + c_m) D_i,m,   b_k = sum_{m<k} R_z(theta_m) D_1,m
+
+    (``a_k``, ``b_k``: displacements of the follower and of the leader in the leader frame
+    at t0, independent of x(t0)).  A range is invariant under the common rotation
+    ``R_z(theta_k)^T``, so with ``q_f = 1p_f(t0) + R_z(1psi_f(t0)) a_k - b_k`` a row is
+    ``|| sum_f S[r, f] q_f + R_z(theta_k) c_r ||``: linear in the positions and in
+    (cos, sin) of the yaws at t0, for every row at once.
+    """
+
+    def __init__(self, hist: BatchHistory):
+        n_f = hist.n_f
+        self.n_f, self.n = n_f, KAPPA * n_f
+        K = hist.n_steps
+        self.K = K
+        turn = np.asarray(hist.turn, dtype=float).reshape(K)
+        dyaw = np.asarray(hist.dyaw, dtype=float).reshape(K, n_f)
+        d_i = np.asarray(hist.d_i, dtype=float).reshape(K, n_f, 3)
+        d_1 = np.asarray(hist.d_1, dtype=float).reshape(K, 3)
+        theta = np.concatenate([[0.0], np.cumsum(turn)])                       # (K+1,)
+        cyaw = np.concatenate([np.zeros((1, n_f)), np.cumsum(dyaw, axis=0)])    # (K+1, n_f)
+        ang = theta[:-1, None] + cyaw[:-1]
+        ca, sa = np.cos(ang), np.sin(ang)
+        a = np.zeros((K + 1, n_f, 3))
+        a[1:, :, 0] = np.cumsum(ca * d_i[..., 0] - sa * d_i[..., 1], axis=0)
+        a[1:, :, 1] = np.cumsum(sa * d_i[..., 0] + ca * d_i[..., 1], axis=0)
+        a[1:, :, 2] = np.cumsum(d_i[..., 2], axis=0)
+        ct, st = np.cos(theta[:-1]), np.sin(theta[:-1])
+        b = np.zeros((K + 1, 3))
+        b[1:, 0] = np.cumsum(ct * d_1[:, 0] - st * d_1[:, 1])
+        b[1:, 1] = np.cumsum(st * d_1[:, 0] + ct * d_1[:, 1])
+        b[1:, 2] = np.cumsum(d_1[:, 2])
+        self.theta, self.cyaw, self.a, self.b = theta, cyaw, a, b
+        self.turn, self.d_i = turn, d_i
+        self.Q = hist.Q
+        ev = hist.events
+        self.ev_k = [e[0] for e in ev]
+        sizes = [e[3].size for e in ev]
+        self.ev_slices = []
+        o = 0
+        for m in sizes:
+            self.ev_slices.append(slice(o, o + m))
+            o += m
+        self.M = o
+        if o:
+            k_r = np.concatenate([np.full(e[3].size, e[0], dtype=int) for e in ev])
+            S = np.concatenate([e[1] for e in ev]).reshape(o, n_f)
+            c = np.concatenate([e[2] for e in ev]).reshape(o, 3)
+            self.z = np.concatenate([e[3] for e in ev])
+        else:
+            k_r, S, c, self.z = np.zeros(0, int), np.zeros((0, n_f)), np.zeros((0, 3)), np.zeros(0)
+        self.R_blocks = [e[4] for e in ev]
+        self.k_r, self.S, self.c = k_r, S, c
+        th = theta[k_r]
+        cr, sr = np.cos(th), np.sin(th)
+        c_rot = np.stack([cr * c[:, 0] - sr * c[:, 1], sr * c[:, 0] + cr * c[:, 1], c[:, 2]], axis=1)
+        self.const = c_rot - S.sum(axis=1)[:, None] * b[k_r]        # R_z(theta) c - (sum_f S) b_k
+        self.a_r = a[k_r]                                            # (M, n_f, 3)
+        self.sd = np.sqrt(np.concatenate([np.diag(R) for R in self.R_blocks])) if o else np.zeros(0)
+        self.diagonal = all(np.count_nonzero(R - np.diag(np.diag(R))) == 0 for R in self.R_blocks)
+
+    def whitener(self, mask: np.ndarray):
+        """W for the kept rows: a vector (diagonal R) or a sparse block-diagonal matrix."""
+        if self.diagonal:
+            return 1.0 / self.sd[mask]
+        from scipy.sparse import block_diag
+        blocks = []
+        for sl, R in zip(self.ev_slices, self.R_blocks):
+            m = mask[sl]
+            if m.any():
+                blocks.append(np.linalg.inv(np.linalg.cholesky(R[np.ix_(m, m)])))
+        return block_diag(blocks, format="csr")
+
+    def ranges(self, x0, rows=None, want_jac: bool = False):
+        """Predicted ranges h (of ``rows``, default all) and, optionally, dh/dx(t0)."""
+        X = np.asarray(x0, dtype=float).reshape(self.n_f, KAPPA)
+        S = self.S if rows is None else self.S[rows]
+        a_r = self.a_r if rows is None else self.a_r[rows]
+        const = self.const if rows is None else self.const[rows]
+        cy, sy = np.cos(X[:, 3]), np.sin(X[:, 3])
+        ra_x = cy * a_r[..., 0] - sy * a_r[..., 1]                   # R_z(1psi(t0)) a_k, (m, n_f)
+        ra_y = sy * a_r[..., 0] + cy * a_r[..., 1]
+        diff = S @ X[:, :3] + const
+        diff[:, 0] += np.einsum("rf,rf->r", S, ra_x)
+        diff[:, 1] += np.einsum("rf,rf->r", S, ra_y)
+        diff[:, 2] += np.einsum("rf,rf->r", S, a_r[..., 2])
+        h = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        if not want_jac:
+            return h, None
+        u = diff / np.maximum(h, _MIN_RANGE_M)[:, None]
+        H = np.empty((S.shape[0], self.n_f, KAPPA))
+        H[:, :, :3] = S[:, :, None] * u[:, None, :]
+        # d/dpsi R_z(psi) a = (-(R a)_y, (R a)_x, 0)
+        H[:, :, 3] = S * (u[:, 1:2] * ra_x - u[:, 0:1] * ra_y)
+        return h, H.reshape(S.shape[0], self.n)
+
+    def states(self, x0) -> np.ndarray:
+        """x(t_k), k = 0..K, along the deterministic trajectory from x0: (K+1, n_f, 4)."""
+        X = np.asarray(x0, dtype=float).reshape(self.n_f, KAPPA)
+        cy, sy = np.cos(X[:, 3]), np.sin(X[:, 3])
+        q = np.empty((self.K + 1, self.n_f, 3))
+        q[..., 0] = X[:, 0] + cy * self.a[..., 0] - sy * self.a[..., 1] - self.b[:, None, 0]
+        q[..., 1] = X[:, 1] + sy * self.a[..., 0] + cy * self.a[..., 1] - self.b[:, None, 1]
+        q[..., 2] = X[:, 2] + self.a[..., 2] - self.b[:, None, 2]
+        ct, st = np.cos(self.theta)[:, None], np.sin(self.theta)[:, None]
+        out = np.empty((self.K + 1, self.n_f, KAPPA))
+        out[..., 0] = ct * q[..., 0] + st * q[..., 1]                # R_z(theta_k)^T q
+        out[..., 1] = -st * q[..., 0] + ct * q[..., 1]
+        out[..., 2] = q[..., 2]
+        out[..., 3] = wrap_angle(X[:, 3] + self.cyaw)
+        return out
 
 
 def _prior_residual(x0, x_prior):
@@ -553,43 +702,29 @@ def _prior_residual(x0, x_prior):
     return d
 
 
-def _batch_eval(x0, x_prior, L0inv, events, masks, want_jac: bool):
-    """Whitened residuals (and Jacobian w.r.t. x0) of the batch problem."""
-    n = x0.size
-    res = [L0inv @ _prior_residual(x0, x_prior)]
-    jac = [L0inv] if want_jac else None
-    x = x0.copy()
-    Phi = np.eye(n)
-    for ev, mask in zip(events, masks):
-        if ev.step_fn is not None:
-            x, F = ev.step_fn(x)
-            if want_jac:
-                Phi = F @ Phi
-            continue
-        if mask is None or not mask.any():
-            continue
-        h, H = ev.h_fn(x)
-        if mask.all():
-            if ev.W is None:
-                ev.W = np.linalg.inv(np.linalg.cholesky(ev.R))
-            W = ev.W
-        else:
-            W = np.linalg.inv(np.linalg.cholesky(ev.R[np.ix_(mask, mask)]))
-        res.append(W @ (ev.z - h)[mask])
-        if want_jac:
-            jac.append(-(W @ H[mask]) @ Phi)
-    r_all = np.concatenate(res)
-    return r_all, (np.vstack(jac) if want_jac else None), x
+def _batch_eval(prob: _BatchProblem, x0, x_prior, L0inv, rows, W, want_jac: bool):
+    """Whitened residuals (and Jacobian w.r.t. x0) of the batch problem, kept ``rows`` only:
+    ``r = [L0^-1 (x0 - x_prior); W (z - h(x(x0)))]``, ``J = [L0^-1; -W dh/dx0]``."""
+    h, H = prob.ranges(x0, rows, want_jac)
+    r = np.concatenate([L0inv @ _prior_residual(x0, x_prior), W * (prob.z[rows] - h)
+                        if isinstance(W, np.ndarray) else W @ (prob.z[rows] - h)])
+    if not want_jac:
+        return r, None
+    JH = W[:, None] * H if isinstance(W, np.ndarray) else W @ H
+    return r, np.vstack([L0inv, -JH])
 
 
-def _lm_solve(x0, x_prior, L0inv, events, masks, max_iterations, gate_sigma, tol):
-    """Levenberg-Marquardt on the batch problem; masks are updated in place (outliers)."""
+def _lm_solve(prob: _BatchProblem, x0, x_prior, L0inv, mask, max_iterations, gate_sigma, tol):
+    """Levenberg-Marquardt on the batch problem; ``mask`` (kept rows) is updated in place
+    (outliers).  The Jacobian is evaluated only at accepted steps."""
     total_iter = 0
     n_out = 0
     cost = math.inf
     for attempt in range(2):
         lam = 1e-4
-        r, J, _ = _batch_eval(x0, x_prior, L0inv, events, masks, True)
+        rows = np.flatnonzero(mask)
+        W = prob.whitener(mask)
+        r, J = _batch_eval(prob, x0, x_prior, L0inv, rows, W, True)
         cost = float(r @ r)
         for _ in range(max_iterations):
             total_iter += 1
@@ -602,15 +737,15 @@ def _lm_solve(x0, x_prior, L0inv, events, masks, max_iterations, gate_sigma, tol
                 continue
             x_try = x0 + delta
             x_try[3::KAPPA] = wrap_angle(x_try[3::KAPPA])
-            r_try, J_try, _ = _batch_eval(x_try, x_prior, L0inv, events, masks, True)
+            r_try, _ = _batch_eval(prob, x_try, x_prior, L0inv, rows, W, False)
             c_try = float(r_try @ r_try)
             if c_try <= cost:
-                x0, r, J = x_try, r_try, J_try
                 small = cost - c_try < tol * max(1.0, cost) or np.max(np.abs(delta)) < 1e-9
-                cost = c_try
+                x0, cost = x_try, c_try
                 lam = max(lam * 0.1, 1e-9)
                 if small:
                     break
+                r, J = _batch_eval(prob, x0, x_prior, L0inv, rows, W, True)
             else:
                 lam *= 10.0
                 if lam > 1e8:
@@ -618,72 +753,106 @@ def _lm_solve(x0, x_prior, L0inv, events, masks, max_iterations, gate_sigma, tol
         if attempt == 1 or gate_sigma is None:
             break
         # outliers: whitened residual of each measurement at the MAP trajectory
-        x = x0.copy()
-        changed = False
-        for k, ev in enumerate(events):
-            if ev.step_fn is not None:
-                x, _ = ev.step_fn(x)
-                continue
-            h, _ = ev.h_fn(x)
-            e = (ev.z - h) / np.sqrt(np.diag(ev.R))
-            bad = np.abs(e) > gate_sigma
-            if bad.any():
-                masks[k] = masks[k] & ~bad
-                n_out += int(bad.sum())
-                changed = True
-        if not changed:
+        h, _ = prob.ranges(x0)
+        bad = np.abs((prob.z - h) / prob.sd) > gate_sigma
+        if not bad.any():
             break
+        mask &= ~bad
+        n_out += int(bad.sum())
     return x0, cost, total_iter, n_out
 
 
-def batch_map(x_prior, P0, events: Sequence[_Event], *, x0_init=None, extra_starts=(),
+def batch_map(x_prior, P0, history: BatchHistory, *, x0_init=None, extra_starts=(),
               max_iterations: int = 20, gate_sigma: float | None = 4.0, tol: float = 1e-9):
-    """Maximum-a-posteriori x(t0) from the prior N(x_prior, P0) and a history of events.
+    """Maximum-a-posteriori x(t0) from the prior N(x_prior, P0) and a :class:`BatchHistory`.
 
     Minimizes ``|x0 - x_prior|^2_{P0^-1} + sum_k |z_k - h_k(x_k(x0))|^2_{R_k^-1}`` through the
-    exact (deterministic) dynamics by Levenberg-Marquardt from ``x0_init`` (default the prior
-    mean) and from each of ``extra_starts``, keeping the lowest cost, and re-solves once
-    without the measurements whose whitened residual exceeds ``gate_sigma``.  The covariance is then
-    recursed along the MAP trajectory (predictions with F P F^T + Q, Joseph updates with the
-    Jacobians at the MAP states), so the result is the linearized filter about the best
-    trajectory rather than about the running estimates.
+    exact (deterministic) dynamics, in closed form in x0 (:class:`_BatchProblem`), by
+    Levenberg-Marquardt from ``x0_init`` (default the prior mean) and from each of
+    ``extra_starts``, keeping the lowest cost, and re-solves once without the measurements
+    whose whitened residual exceeds ``gate_sigma``.  The covariance is then recursed along the
+    MAP trajectory (predictions with F P F^T + Q, Joseph updates with the Jacobians at the MAP
+    states), so the result is the linearized filter about the best trajectory rather than
+    about the running estimates.
 
     Returns (x_end, P_end, x0_map, n_iterations, n_outliers, cost, n_residuals): ``cost`` is
     the minimized sum of squared whitened residuals (prior included), ``n_residuals`` the
     number of scalar measurements kept; at the right minimum ``cost`` is about
     chi-square(n_residuals + n) distributed, a far larger one flags a wrong basin.
     """
+    prob = history if isinstance(history, _BatchProblem) else _BatchProblem(history)
     x_prior = np.asarray(x_prior, dtype=float)
     L0inv = np.linalg.inv(np.linalg.cholesky(P0))
     starts = [x_prior] if x0_init is None else [np.asarray(x0_init, dtype=float)]
     starts += [np.asarray(v, dtype=float) for v in extra_starts]
     best = None
     for start in starts:
-        masks = [None if ev.step_fn is not None else np.ones(ev.z.size, dtype=bool) for ev in events]
-        x0, cost, it, n_out = _lm_solve(start.copy(), x_prior, L0inv, events, masks,
+        mask = np.ones(prob.M, dtype=bool)
+        x0, cost, it, n_out = _lm_solve(prob, start.copy(), x_prior, L0inv, mask,
                                         max_iterations, gate_sigma, tol)
         if best is None or cost < best[1]:
-            best = (x0, cost, it, n_out, masks)
-    x0, best_cost, total_iter, n_out, masks = best
-    # covariance along the MAP trajectory
-    x = x0.copy()
-    P = np.asarray(P0, dtype=float).copy()
-    for ev, mask in zip(events, masks):
-        if ev.step_fn is not None:
-            x, F = ev.step_fn(x)
-            P = F @ P @ F.T + ev.Q
+            best = (x0, cost, it, n_out, mask)
+    x0, best_cost, total_iter, n_out, mask = best
+    P_end = _covariance_along(prob, x0, np.asarray(P0, dtype=float), mask)
+    x_end = prob.states(x0)[-1].reshape(-1)
+    return x_end, P_end, x0, total_iter, n_out, best_cost, int(mask.sum())
+
+
+def _covariance_along(prob: _BatchProblem, x0, P0, mask) -> np.ndarray:
+    """EKF covariance recursion along the trajectory from x0 (F and H at its states)."""
+    xs = prob.states(x0)                                      # (K+1, n_f, 4)
+    n_f, n = prob.n_f, prob.n
+    # step Jacobians (leader_frame_step): [R_z(w1 dt)^T, R_z(w1 dt)^T dR_z(psi_k) D_i,k; 0, 1]
+    ct, st = np.cos(prob.turn), np.sin(prob.turn)             # R_z(turn)^T = [[c, s], [-s, c]]
+    cy, sy = np.cos(xs[:-1, :, 3]), np.sin(xs[:-1, :, 3])
+    gx = -sy * prob.d_i[..., 0] - cy * prob.d_i[..., 1]
+    gy = cy * prob.d_i[..., 0] - sy * prob.d_i[..., 1]
+    F = np.zeros((prob.K, n_f, KAPPA, KAPPA))
+    F[:, :, 0, 0] = ct[:, None]
+    F[:, :, 0, 1] = st[:, None]
+    F[:, :, 1, 0] = -st[:, None]
+    F[:, :, 1, 1] = ct[:, None]
+    F[:, :, 2, 2] = 1.0
+    F[:, :, 3, 3] = 1.0
+    F[:, :, 0, 3] = ct[:, None] * gx + st[:, None] * gy
+    F[:, :, 1, 3] = -st[:, None] * gx + ct[:, None] * gy
+    if n_f == 1:
+        F_full = F[:, 0]
+    else:
+        F_full = np.zeros((prob.K, n, n))
+        for f in range(n_f):
+            o = KAPPA * f
+            F_full[:, o:o + KAPPA, o:o + KAPPA] = F[:, f]
+    # range Jacobians at the trajectory's states: S[r, f] (diff / |diff|) in the frame at t_k
+    if prob.M:
+        diff = np.einsum("rf,rfc->rc", prob.S, xs[prob.k_r, :, :3]) + prob.c
+        u = diff / np.maximum(np.linalg.norm(diff, axis=1), _MIN_RANGE_M)[:, None]
+        H_all = np.zeros((prob.M, n_f, KAPPA))
+        H_all[:, :, :3] = prob.S[:, :, None] * u[:, None, :]
+        H_all = H_all.reshape(prob.M, n)
+    P = P0.copy()
+    k_done = 0
+
+    def advance(to):
+        nonlocal P, k_done
+        for k in range(k_done, to):
+            Fk = F_full[k]
+            P = Fk @ P @ Fk.T + prob.Q[k]
             P = 0.5 * (P + P.T)
+        k_done = max(k_done, to)
+
+    for k_e, sl, R in zip(prob.ev_k, prob.ev_slices, prob.R_blocks):
+        advance(k_e)
+        m = mask[sl]
+        if not m.any():
             continue
-        if not mask.any():
-            continue
-        h, H = ev.h_fn(x)
-        H = H[mask]
-        R = ev.R[np.ix_(mask, mask)]
+        H = H_all[sl][m]
+        Rm = R[np.ix_(m, m)]
         PHt = P @ H.T
-        K = np.linalg.solve(H @ PHt + R, PHt.T).T
-        P = joseph_update(P, K, H, R)
-    n_res = int(sum(int(m.sum()) for m in masks if m is not None))
-    return x, P, x0, total_iter, n_out, best_cost, n_res
+        K = np.linalg.solve(H @ PHt + Rm, PHt.T).T
+        P = joseph_update(P, K, H, Rm)
+    advance(prob.K)
+    return P
 
 
 def _first_estimate(h_fn, x_lin):
@@ -794,7 +963,8 @@ class _FilterBase:
         self._P_start = self.P.copy()
         self._x0_map: np.ndarray | None = None
         self._pending_batches = list(config.batch_times_s)
-        self._history: list[_Event] | None = [] if self._pending_batches else None
+        self._history: BatchHistory | None = \
+            BatchHistory(self.x.size // KAPPA) if self._pending_batches else None
         self._x_lin: np.ndarray | None = None   # FEJ linearization point (after the batches)
         self.n_linearization_resets = 0
         self.n_batch_restarts = 0
@@ -826,7 +996,7 @@ class _FilterBase:
         self.t_s += dt
         self.n_predictions += 1
         if self._history is not None:
-            self._history.append(_Event(step_fn=step_fn, Q=Q))
+            self._history.add_step(step_fn, Q)
         return True
 
     def _maybe_batch(self) -> None:
@@ -898,11 +1068,12 @@ class _FilterBase:
             self.n_linearization_resets += 1
 
     def _apply(self, z, h_fn, R_eff, statuses: list[UpdateStatus], idx: list[int],
-               ci_mask: np.ndarray | None = None):
+               ci_mask: np.ndarray | None = None, geometry=None):
         """Gate the screened measurements ``idx`` at the prior, then update with the rest.
 
         ``ci_mask`` (per screened measurement) marks those fused by covariance intersection
         (decentralized neighbour ranges); the others get the iterated EKF update first.
+        ``geometry = (S, c)`` describes them for the history (:class:`BatchHistory`).
         """
         m = len(statuses)
         nu_all = np.full(m, np.nan)
@@ -929,8 +1100,9 @@ class _FilterBase:
                 statuses[i] = UpdateStatus.GATED
         exact = np.flatnonzero(~ci_mask)
         if self._history is not None and exact.size:
-            self._history.append(_Event(z=z[exact].copy(), h_fn=_subset(h_fn, exact),
-                                        R=np.array(R_eff[np.ix_(exact, exact)], dtype=float)))
+            S, c = geometry
+            self._history.add_ranges(S[exact], c[exact], z[exact].copy(),
+                                     np.array(R_eff[np.ix_(exact, exact)], dtype=float))
         iters = 0
         for group, use_ci in ((np.flatnonzero(ok & ~ci_mask), False), (np.flatnonzero(ok & ci_mask), True)):
             if not group.size:
@@ -1111,7 +1283,8 @@ class DecentralizedEKF(_FilterBase):
         ci_mask = (np.asarray(nbr_id) > 0) if cfg.neighbor_fusion == "ci" else None
         if ci_mask is not None and len(good) < len(nbr_id):
             ci_mask = ci_mask[np.asarray(good, dtype=int)]
-        return self._apply(np.asarray(z), h_fn, R_eff, statuses, idx, ci_mask)
+        geometry = (np.ones((m, 1)), -pos_n)
+        return self._apply(np.asarray(z), h_fn, R_eff, statuses, idx, ci_mask, geometry)
 
     def update_range(self, range_m: float, neighbor: int, x_neighbor=None, p_neighbor=None,
                      t_s: float | None = None, t_neighbor_s: float | None = None) -> UpdateResult:
@@ -1232,4 +1405,5 @@ class CentralizedEKF(_FilterBase):
             return group_ranges(x, sel_pairs, selection)
 
         R_eff = np.eye(len(idx)) * self._r_now()
-        return self._apply(ranges[idx], h_fn, R_eff, statuses, idx)
+        geometry = (selection, np.zeros((len(idx), 3)))
+        return self._apply(ranges[idx], h_fn, R_eff, statuses, idx, geometry=geometry)
