@@ -126,6 +126,9 @@ class PlannerConfig:
     d_up_m: float = D_UP_M
     collision_m: float = 1.0        # yl: minimum inter-robot distance (not given in the paper)
     keep_within_m: float = D_LOW_M  # spanning-tree edges stay within this distance
+    # a pair found closer than the collision distance at planning time must separate at
+    # least this fast until it is clear again (otherwise the problem is infeasible)
+    separation_speed_m_s: float = 0.25
     max_wall_time_s: float = 0.5
     relax_connectivity: bool = True   # on an infeasible solve, retry without the tree edges
     max_iter: int = 200
@@ -142,7 +145,7 @@ class PlannerConfig:
             raise ValueError("u_low, u_up: must be finite with u_low < u_up")
         if not (0.0 < self.collision_m < self.keep_within_m <= self.d_up_m):
             raise ValueError("collision_m, keep_within_m: need 0 < collision_m < keep_within_m <= d_up_m")
-        for name in ("max_wall_time_s", "tol"):
+        for name in ("max_wall_time_s", "tol", "separation_speed_m_s"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
@@ -160,6 +163,19 @@ class PlannerConfig:
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         shape = (KAPPA, self.n_ctrl)
         return np.full(shape, self.u_low), np.full(shape, self.u_up)
+
+    def collision_lower_bounds(self, d0_m: float, clearance_m: float, horizon_s: float) -> np.ndarray:
+        """Lower bounds of the collision rows ``d_s - required >= lb_s`` of one pair.
+
+        0 (the full requirement ``yl + clearance + L h / 4``) when the pair starts clear of
+        it; a pair already inside at the planning instant (estimated distance ``d0_m``) must
+        instead separate at ``separation_speed_m_s`` until it is clear: ``d_s >= min(required,
+        d0 + v_sep t_s)``, which keeps the problem feasible without ever allowing it closer.
+        """
+        h = horizon_s / self.n_steps
+        required = self.collision_m + clearance_m + self.max_closing_speed_m_s * h / 4.0
+        t_s = 0.5 * h * np.arange(1, self.n_samples)
+        return np.minimum(0.0, d0_m + self.separation_speed_m_s * t_s - required)
 
 
 @dataclass(frozen=True)
@@ -258,7 +274,7 @@ def clearance_m(sigma_i_m: float, sigma_j_m: float, n_sigma: float = 2.0,
 
 def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
                prior_infos_z: dict | None = None, d_comm_m: float = D_UP_M,
-               clearance_sigmas: float = 2.0) -> list[NeighbourInfo]:
+               clearance_sigmas: float = 2.0, guard_band_m: float = 0.0) -> list[NeighbourInfo]:
     """Robot i's 1-hop view at planning time: the robots within communication range.
 
     ``poses0`` (N, 4): poses at t in the fixed frame (leader: zeros, others: estimates);
@@ -266,7 +282,8 @@ def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
     (N, N) from planner.gramian.inverse_noise_pairs; ``parent``: connectivity tree
     (:func:`spanning_tree`); ``prior_infos_z``: P~_j^-1 per robot (for the leader's objective
     and the collision clearance, ``clearance_sigmas`` standard deviations, see
-    :func:`clearance_m`).
+    :func:`clearance_m`); ``guard_band_m``: added to every clearance, the band of a range
+    guard (:attr:`planner.safety.RangeGuard.band_m`) so that plans stay out of it.
     """
     poses0 = np.asarray(poses0, dtype=float)
     d = np.linalg.norm(poses0[:, :3] - poses0[i, :3], axis=1)
@@ -279,8 +296,8 @@ def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
             continue
         tree = parent.get(i) == j or parent.get(j) == i
         out.append(NeighbourInfo(j, poses0[j], plans.get(j), float(inv_noise[i, j]), tree,
-                                 infos.get(j), clearance_m(sigma_i, position_sigma_m(infos.get(j)),
-                                                           clearance_sigmas)))
+                                 infos.get(j), guard_band_m + clearance_m(
+                                     sigma_i, position_sigma_m(infos.get(j)), clearance_sigmas)))
     return out
 
 
@@ -726,7 +743,9 @@ class LocalPlanner(_Solver):
                     raise ValueError(f"neighbours[{k}].clearance_m: must be finite and >= 0")
                 values.update({f"active{k}": 1.0, f"inv_noise{k}": inv_noise,
                                f"clear{k}": clear, f"pos{k}": poses[:, :3]})
-                lbg += [0.0] * n_con + [0.0 if nb.tree_edge else -np.inf] * n_con
+                d0 = float(np.linalg.norm(poses[0, :3] - pose0[:3]))
+                lbg += list(cfg.collision_lower_bounds(d0, clear, horizon_s))
+                lbg += [0.0 if nb.tree_edge else -np.inf] * n_con
                 if self.role is Role.LEADER:
                     prior_j = np.eye(KAPPA) * 0.0 if nb.prior_info_z is None else \
                         _check_finite(f"neighbours[{k}].prior_info_z", nb.prior_info_z, (KAPPA, KAPPA))
@@ -828,10 +847,14 @@ class CentralPlanner(_Solver):
                   else _check_finite("clearance", clearance, (n, n))}
         lbg = []
         edges = {tuple(sorted(e)) for e in tree_edges}
+        q = values["poses0"]
         for i in range(n):
             for j in range(i + 1, n):
                 n_con = self.cfg.n_samples - 1
-                lbg += [0.0] * n_con + [0.0 if (i, j) in edges else -np.inf] * n_con
+                d0 = float(np.linalg.norm(q[i, :3] - q[j, :3]))
+                lbg += list(self.cfg.collision_lower_bounds(d0, float(values["clearance"][i, j]),
+                                                            horizon_s))
+                lbg += [0.0 if (i, j) in edges else -np.inf] * n_con
         return values, np.asarray(lbg, dtype=float)
 
     def metric(self, control_points: Sequence, horizon_s, poses0, prior_info_z, inv_noise) -> float:

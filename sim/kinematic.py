@@ -23,6 +23,7 @@ from planner.estimation import (CentralizedEKF, DecentralizedEKF, EstimationConf
                                 RangeMeasurement)
 from planner.model import D_LOW_M, D_UP_M, KAPPA, leader_frame_state, propagate_global, \
     wrap_angle
+from planner.safety import RangeGuard, RangeGuardMonitor
 from planner.spline import InputSpline
 
 __all__ = ["EpisodeConfig", "PlannedEpisode", "Replay", "measure_ranges", "plan_episode",
@@ -44,6 +45,7 @@ class EpisodeConfig:
     d_up_m: float = D_UP_M
     # experiments measure estimation, not real time: a generous cap (the daemon's is 0.5 s)
     planner: op.PlannerConfig = field(default_factory=lambda: op.PlannerConfig(max_wall_time_s=30.0))
+    range_guard: bool = True           # optimized metrics fly with planner.safety's guard
 
     @property
     def r_m2(self) -> float:
@@ -85,6 +87,7 @@ class PlannedEpisode:
     true_poses: np.ndarray             # (K+1, N, 4)
     solve_times_s: list[float]
     solve_status: dict[str, int]
+    guard_events: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -141,80 +144,115 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
 
     ``random`` executes the initial plans with the sensing graph taken as fully connected
     (the paper's baseline).  ``same``/``trace`` use the decentralized EKF and each robot's
-    local planner (Jacobi: every robot plans with its neighbours' previous plans);
-    ``lambda_min`` the centralized EKF and planner.
+    local planner (one Gauss-Seidel pass: each robot plans with the latest plans of its
+    neighbours); ``lambda_min`` the centralized EKF and planner.
+
+    Optimized metrics fly with the range guard (planner.safety, ``cfg.range_guard``): a
+    robot whose measured range to a neighbour falls below yl + the guard band brakes and
+    replans at once; every plan keeps the band as extra clearance.
     """
     if metric not in METRICS:
         raise ValueError(f"metric: expected one of {METRICS}, got {metric!r}")
     q0 = np.asarray(q0, dtype=float)
     n = q0.shape[0]
     k_steps, ts = cfg.n_steps, cfg.ts_s
+    pc = cfg.planner
     plans = {i: initial_plans[i] for i in range(n)}
     inv = gm.inverse_noise_pairs(cfg.intensity_m2_s, n)
     est = cfg.estimation()
     central = metric == "lambda_min"
+    guarded = metric != "random" and cfg.range_guard
+    guard = RangeGuard(pc.collision_m, float(np.sqrt(cfg.r_m2)), pc.max_closing_speed_m_s, ts)
+    band = guard.band_m if guarded else 0.0
+    monitors = {i: RangeGuardMonitor(guard) for i in range(n)}
     if central:
         ekf = CentralizedEKF(n, x0_hat, config=est)
-        cplanner = op.CentralPlanner(cfg.planner, n)
+        cplanner = op.CentralPlanner(pc, n)
     else:
         filters = _decentralized_filters(x0_hat, cfg)
         objective = op.Objective.TRACE if metric == "trace" else op.Objective.SAME
-        planners = {i: op.LocalPlanner(cfg.planner, op.Role.LEADER if i == 0 else op.Role.FOLLOWER,
+        planners = {i: op.LocalPlanner(pc, op.Role.LEADER if i == 0 else op.Role.FOLLOWER,
                                        n - 1, objective) for i in range(n)}
     q = q0.copy()
     inputs = np.zeros((k_steps, n, KAPPA))
     true = np.zeros((k_steps + 1, n, KAPPA))
     true[0] = q
     solve_times, status = [], {}
+    guard_events = {"trips": 0, "brake_steps": 0, "guard_replans": 0}
+
+    def record(res):
+        solve_times.append(res.solve_time_s)
+        status[res.status.value] = status.get(res.status.value, 0) + 1
+
+    def replan(robots, t, horizon, first):
+        if central:
+            x_hat = ekf.x_hat
+            poses0 = np.vstack([np.zeros(KAPPA), x_hat])
+            prior = gm.prior_info_z_full(np.linalg.inv(ekf.P), x_hat[:, 3])
+            parent = op.spanning_tree(poses0[:, :3], cfg.d_up_m)
+            sig = [0.0] + [op.position_sigma_m(np.linalg.inv(ekf.P_i(i))) for i in range(1, n)]
+            clear = np.array([[band + op.clearance_m(a, b) for b in sig] for a in sig])
+            res, all_plans = cplanner.solve(t, horizon, poses0, prior, inv,
+                                            [(p, c) for c, p in parent.items()],
+                                            initial=[plans[i] for i in range(n)] if first else None,
+                                            warm=not first, clearance=clear)
+            record(res)
+            if all_plans is not None:
+                plans.update({i: all_plans[i] for i in range(n)})
+            for i in range(n):
+                monitors[i].plan_replaced(t)
+            return
+        poses0 = np.vstack([np.zeros(KAPPA)] + [filters[i].x_hat_i for i in range(1, n)])
+        priors = {i: filters[i].info_z() for i in range(1, n)}
+        parent = op.spanning_tree(poses0[:, :3], cfg.d_up_m)
+        # one asynchronous (Gauss-Seidel) pass: each robot plans with the latest plans of
+        # its neighbours, as staggered replanning on vehicles would
+        for i in robots:
+            view = op.local_view(i, poses0, plans, inv, parent, priors, cfg.d_up_m,
+                                 guard_band_m=band)
+            if not view:
+                continue
+            res = planners[i].solve(t, horizon, poses0[i], priors.get(i), view,
+                                    initial=plans[i] if first else None, warm=not first)
+            record(res)
+            if res.plan is not None:
+                plans[i] = res.plan
+            monitors[i].plan_replaced(t)
+
     replan_every = max(1, int(round(cfg.replan_period_s / ts)))
+    last_ranges: dict = {}
     for k in range(k_steps):
         t = k * ts
         horizon = cfg.tf_s - t
-        if metric != "random" and k % replan_every == 0 and horizon >= cfg.min_horizon_s:
-            if central:
-                x_hat = ekf.x_hat
-                poses0 = np.vstack([np.zeros(KAPPA), x_hat])
-                rel_yaw = x_hat[:, 3]
-                prior = gm.prior_info_z_full(np.linalg.inv(ekf.P), rel_yaw)
-                parent = op.spanning_tree(poses0[:, :3], cfg.d_up_m)
-                sig = [0.0] + [op.position_sigma_m(np.linalg.inv(ekf.P_i(i))) for i in range(1, n)]
-                clear = np.array([[op.clearance_m(a, b) for b in sig] for a in sig])
-                res, all_plans = cplanner.solve(t, horizon, poses0, prior, inv,
-                                                [(p, c) for c, p in parent.items()],
-                                                initial=None if k else [plans[i] for i in range(n)],
-                                                warm=k > 0, clearance=clear)
-                solve_times.append(res.solve_time_s)
-                status[res.status.value] = status.get(res.status.value, 0) + 1
-                if all_plans is not None:
-                    plans = {i: all_plans[i] for i in range(n)}
-            else:
-                poses0 = np.vstack([np.zeros(KAPPA)] + [filters[i].x_hat_i for i in range(1, n)])
-                priors = {i: filters[i].info_z() for i in range(1, n)}
-                parent = op.spanning_tree(poses0[:, :3], cfg.d_up_m)
-                # one asynchronous (Gauss-Seidel) round: each robot plans with the latest
-                # plans of its neighbours, as staggered replanning on vehicles would
-                for i in range(n):
-                    view = op.local_view(i, poses0, plans, inv, parent, priors, cfg.d_up_m)
-                    if not view:
-                        continue
-                    res = planners[i].solve(t, horizon, poses0[i], priors.get(i), view,
-                                            initial=plans[i] if k == 0 else None,
-                                            warm=k > 0)
-                    solve_times.append(res.solve_time_s)
-                    status[res.status.value] = status.get(res.status.value, 0) + 1
-                    if res.plan is not None:
-                        plans[i] = res.plan
+        can_plan = metric != "random" and horizon >= cfg.min_horizon_s
+        actions = {}
+        if guarded:
+            for i in range(n):
+                mine = {b: d for (a, b), d in last_ranges.items() if a == i}
+                actions[i] = monitors[i].step(t, mine)
+        if can_plan and k % replan_every == 0:
+            replan(range(n), t, horizon, first=k == 0)
+        elif can_plan and any(a.replan for a in actions.values()):
+            guard_events["guard_replans"] += 1
+            replan(range(n) if central else [i for i, a in actions.items() if a.replan],
+                   t, horizon, first=False)
         u = np.stack([plans[i].evaluate_clamped(t + 0.5 * ts)[0] for i in range(n)])
+        for i, a in actions.items():
+            if a.brake:            # even a fresh plan waits for the range to clear
+                u[i] = 0.0
+                guard_events["brake_steps"] += 1
         inputs[k] = u
         q = propagate_global(q, u[None], ts)[1]
         true[k + 1] = q
         ranges = measure_ranges(q, rng, cfg.r_m2, cfg.d_up_m, fully_connected=metric == "random")
+        last_ranges = ranges
         if central:
             ekf.predict(u)
             _central_update(ekf, ranges)
         else:
             _step_filters(filters, u, ranges)
-    return PlannedEpisode(metric, inputs, true, solve_times, status)
+    guard_events["trips"] = sum(m.n_trips for m in monitors.values())
+    return PlannedEpisode(metric, inputs, true, solve_times, status, guard_events)
 
 
 def replay(q0, inputs, x0_hat, rng, cfg: EpisodeConfig, fully_connected: bool,

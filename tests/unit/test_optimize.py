@@ -3,6 +3,8 @@ centralized, and the keep-the-previous-plan rule."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -143,9 +145,13 @@ def test_decentralized_same_reaches_fraction_of_centralized_lambda_min():
     lam_dec = exact_lambda_min([decentral[i] for i in range(n)])
     lam_cen = exact_lambda_min(central_plans)
     assert lam_cen > lam_random and lam_dec > lam_random
-    # measured on seed 7: decentralized SAME reaches 0.54 of the centralized optimum's lambda_min
+    # measured on seed 7: decentralized SAME reaches 0.45 of the centralized optimum's
+    # lambda_min (5574 / 12418).  Its followers start 1.1 m apart, inside the collision
+    # requirement, so both solutions follow the separation rule
+    # (PlannerConfig.collision_lower_bounds); before that rule they had to be 1.54 m apart
+    # 0.3 s later and the ratio was 0.89 (11686 / 13062)
     print(f'lambda_min: random {lam_random:.1f} decentralized SAME {lam_dec:.1f} central {lam_cen:.1f}')
-    assert lam_dec >= 0.45 * lam_cen
+    assert lam_dec >= 0.40 * lam_cen
 
 
 def test_timeout_keeps_previous_plan_and_says_so():
@@ -196,9 +202,11 @@ def test_infeasible_connectivity_is_relaxed_but_collision_never_is():
 def test_unsafe_previous_plan_is_replaced_by_braking():
     q, plans = scenario(3)
     nbrs, priors = follower_problem(q, plans)
-    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
+    # separating at 5 m/s is beyond the input box: a pair found inside yl cannot comply,
+    # so the problem is infeasible
+    planner = op.LocalPlanner(replace(CFG, separation_speed_m_s=5.0), op.Role.FOLLOWER, 2)
     # the plan in force flies straight at a hovering neighbour 3 m ahead (body x = world x
-    # for yaw 0); the neighbour is placed so the problem is infeasible (inside yl now)
+    # for yaw 0); the neighbour is placed inside yl now
     pose = np.array([0.0, 0.0, 0.0, 0.0])
     ahead = InputSpline(0.0, TF, np.vstack([np.full(CFG.n_ctrl, 1.0), np.zeros((3, CFG.n_ctrl))]))
     planner.current = ahead
@@ -207,3 +215,27 @@ def test_unsafe_previous_plan_is_replaced_by_braking():
     assert not res.status.accepted
     assert not res.kept_previous and "braking" in res.message
     assert np.all(res.plan.control_points == 0.0)
+
+
+def test_pair_found_inside_the_collision_distance_must_separate_and_can():
+    """A neighbour 1.2 m away (inside yl + L h / 4 = 1.54 m): the problem stays feasible and
+    the plan's samples keep d >= min(required, d0 + v_sep t) (the separation rule)."""
+    q, plans = scenario(4)
+    nbrs, priors = follower_problem(q, plans)
+    pose = np.array([0.0, 0.0, 0.0, 0.0])
+    close = [op.NeighbourInfo(0, np.array([1.2, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise)]
+    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 1)
+    res = planner.solve(0.0, TF, pose, priors[1], close)
+    assert res.status.accepted
+    own = op.predict_poses(pose, res.plan, 0.0, TF, CFG.n_steps)[1:, :3]
+    d = np.linalg.norm(own - np.array([1.2, 0.0, 0.0]), axis=1)
+    h = TF / CFG.n_steps
+    required = CFG.collision_m + CFG.max_closing_speed_m_s * h / 4.0
+    t = 0.5 * h * np.arange(1, CFG.n_samples)
+    floor = np.minimum(required, 1.2 + CFG.separation_speed_m_s * t)
+    # IPOPT's constraint tolerance (1e-4 scaled) on distances of order 1 m
+    assert np.all(d >= floor - 1e-3)
+    assert d[-1] >= required - 1e-3
+    lb = CFG.collision_lower_bounds(1.2, 0.0, TF)
+    assert lb[0] < 0.0 and lb[-1] == 0.0
+    assert np.all(CFG.collision_lower_bounds(3.0, 0.0, TF) == 0.0)
