@@ -331,6 +331,8 @@ class VehicleInfo:
 
 #: Why the receive path refused a decoded packet or bytes (keys of ``LinkStats.rejected``).
 RX_REJECT_REASONS = (
+    "unknown_message",        # a message id the dialect lacks: pymavlink checks neither its
+                              # CRC nor its signature, so it is never handled nor recorded
     "non_finite",             # NaN/inf in a telemetry field we use, or in a value derived from it
     "bad_value",              # ODOMETRY with an unusable quaternion or an unsupported frame
     "other_component",        # from the vehicle's system but not its autopilot component
@@ -595,6 +597,11 @@ class VehicleLink:
                 for m in protocol.parse_datagram(mav, data):
                     if m.get_type() == "BAD_DATA":
                         self._bad_packets += 1
+                        continue
+                    if isinstance(m, mavlink2.MAVLink_unknown):
+                        # pymavlink returns an unknown message id before checking its CRC
+                        # or its signature: nothing about it is verified
+                        self._reject("unknown_message", m.get_type())
                         continue
                     try:
                         self._handle(m)
