@@ -47,13 +47,17 @@ class ScriptedVehicle:
         last one less than 0.5 s ago.
     signing_key : bytes, optional
         Sign outgoing packets (stock pymavlink signing).
+    verify_first : bool
+        With ``signing_key``: check incoming signatures with the project's
+        :func:`flight.signing.install_signing` (verify the HMAC first, count rejections in
+        ``signing_stats``; every unsigned packet refused) instead of pymavlink's stock check.
     """
 
     def __init__(self, autopilot: Autopilot = Autopilot.PX4, *, system_id: int = 1,
                  component_id: int = 1, heartbeat_hz: float = 20.0,
                  telemetry_hz: float = 20.0, velocity_source: str = "odometry",
                  offboard_min_stream_s: float = 0.2, signing_key: bytes | None = None,
-                 send_telemetry: bool = True) -> None:
+                 send_telemetry: bool = True, verify_first: bool = False) -> None:
         self.autopilot = autopilot
         self.system_id = system_id
         self.component_id = component_id
@@ -63,6 +67,8 @@ class ScriptedVehicle:
         self.offboard_min_stream_s = offboard_min_stream_s
         self.signing_key = signing_key
         self.send_telemetry = send_telemetry
+        self.verify_first = verify_first
+        self.signing_stats = None
         # scripted behaviour
         self.silent_commands: set[int] = set()
         self.answer_from_attempt: dict[int, int] = {}
@@ -106,6 +112,9 @@ class ScriptedVehicle:
             self._mav.signing.sign_outgoing = True
             self._mav.signing.link_id = 1
             self._mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+            if self.verify_first:
+                from flight.signing import install_signing
+                self.signing_stats = install_signing(self._mav, self.signing_key, link_id=1)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind(("127.0.0.1", 0))
         self._peer = peer

@@ -7,7 +7,8 @@ import os
 import pytest
 
 from flight.protocol import mavlink2
-from flight.signing import SigningConfig, install_signing, load_key, write_key
+from flight.signing import (SigningConfig, install_signing, load_key, signing_timestamp_now,
+                            write_key)
 
 KEY = bytes(range(32))
 T2015 = 400_000_000_000   # a plausible signing timestamp (about 2026), 10 us units
@@ -160,3 +161,64 @@ def test_signed_link_over_udp_survives_a_forged_packet(make_pair, tmp_path):
     assert snap.link_alive and snap.heartbeat_age_s < 0.5
     assert snap.armed.value is False
     assert stats.rejected_replay == 0
+
+
+def _find_sent(tlog_path, mtype, our_sys=1, our_comp=191):
+    from flight.tlog import read_tlog
+    return [r.raw for r in read_tlog(tlog_path)
+            if r.msg.get_type() == mtype and r.msg.get_srcSystem() == our_sys
+            and r.msg.get_srcComponent() == our_comp]
+
+
+def test_a_signing_vehicle_refuses_forged_commands_and_setpoints_over_udp(make_pair, tmp_path):
+    """The vehicle side of signing (the same verify-first check, on the scripted vehicle's
+    codec): COMMAND_LONG and SET_POSITION_TARGET_LOCAL_NED that are unsigned, signed with
+    another key, replayed verbatim, or stamped 2**48 - 1 with a junk HMAC are refused and
+    counted; our genuine signed commands and setpoints are accepted before and after."""
+    import socket
+    key_path = tmp_path / "swarm.key"
+    write_key(key_path, KEY)
+    tlog = tmp_path / "link.tlog"
+    link, veh = make_pair(link=dict(signing=SigningConfig(key_path), tlog_path=tlog),
+                          vehicle=dict(signing_key=KEY, verify_first=True,
+                                       send_telemetry=False))
+    link.wait_heartbeat(2.0)
+    vstats = veh.signing_stats
+    link.request_telemetry(((mavlink2.MAVLINK_MSG_ID_ATTITUDE, 10.0),))   # a genuine command
+    for _ in range(3):
+        link.send_velocity_setpoint((0.2, 0.0, 0.0), 0.0)                # genuine setpoints
+    assert veh.wait_for(lambda v: len(v.setpoints) >= 3 and len(v.commands) >= 1, 2.0)
+    genuine_cmd = _find_sent(tlog, "COMMAND_LONG")[-1]
+    genuine_sp = _find_sent(tlog, "SET_POSITION_TARGET_LOCAL_NED")[-1]
+    n_cmd, n_sp = len(veh.commands), len(veh.setpoints)
+
+    arm = mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    fast = mavlink2.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, 8, 1479, 0, 0, 0, 9.0, 0, 0, 0, 0, 0, 0, 0.0)
+    unsigned = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    wrong_key = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    wrong_key.signing.secret_key = b"\x07" * 32
+    wrong_key.signing.sign_outgoing = True
+    wrong_key.signing.timestamp = signing_timestamp_now() + 1000
+    forged = [arm.pack(unsigned), fast.pack(unsigned),                 # unsigned
+              arm.pack(wrong_key), fast.pack(wrong_key),               # another key
+              genuine_cmd, genuine_sp,                                 # replayed verbatim
+              _forge(genuine_cmd), _forge(genuine_sp)]                 # 2**48 - 1, junk HMAC
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for buf in forged:
+            attacker.sendto(buf, veh.address)
+        assert veh.wait_for(lambda v: vstats.rejected_total >= len(forged), 2.0)
+    finally:
+        attacker.close()
+    assert vstats.rejected_unsigned == 2
+    assert vstats.rejected_bad_signature == 4       # wrong key (2) and far-future forgeries (2)
+    assert vstats.rejected_replay == 2
+    assert len(veh.commands) == n_cmd and len(veh.setpoints) == n_sp and not veh.armed
+    # the genuine stream survives: the next setpoints and a command go through
+    for _ in range(3):
+        link.send_velocity_setpoint((0.3, 0.0, 0.0), 0.0)
+    assert veh.wait_for(lambda v: len(v.setpoints) >= n_sp + 3, 2.0)
+    assert all(abs(r.msg.vx - 9.0) > 1 for r in veh.setpoints)
+    assert link.arm().ok and veh.armed
+    assert vstats.rejected_total == len(forged)
