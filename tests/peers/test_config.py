@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import time
 
 import pytest
 import zenoh
@@ -236,3 +237,88 @@ def test_access_control_from_a_file_stops_a_member_publishing_as_another(tmp_pat
             raw.close()
         assert a.latest_plan(4) is None
         assert a.counters()["plan.received"] == 2      # b's plan and the raw plan/3
+
+
+def _swarm_acl(members: dict[int, str]) -> dict:
+    """Default-deny ACL of the listening node: each member user may put (and declare its
+    token) only on its own keys, subscribe to the swarm's keys, and be delivered them."""
+    rules = [
+        {"id": "subscribe", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber",
+                      "liveliness_query"], "key_exprs": ["cg/alpha/**"]},
+        {"id": "deliver", "permission": "allow", "flows": ["egress"],
+         "messages": ["put", "liveliness_token", "declare_subscriber",
+                      "declare_liveliness_subscriber", "liveliness_query"],
+         "key_exprs": ["cg/alpha/**"]},
+    ]
+    subjects, policies = [], []
+    for vid, user in members.items():
+        rules.append({"id": f"own-{vid}", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put", "liveliness_token"], "key_exprs": [f"cg/alpha/*/{vid}"]})
+        subjects.append({"id": f"v{vid}", "usernames": [user]})
+        policies.append({"rules": [f"own-{vid}", "subscribe", "deliver"], "subjects": [f"v{vid}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def test_unknown_sessions_can_neither_publish_plans_nor_read_them(tmp_path):
+    """User/password and a default-deny ACL on the listening node (vehicle 2).  Vehicle 3 is
+    a member.  Three strangers: no credentials, a wrong password, and valid credentials of a
+    user the ACL does not know (``guest``: authenticated, so it has a transport, but no
+    policy).  Each subscribes to ``cg/alpha/**`` and publishes a plan of vehicle 3 with a
+    high sequence number on vehicle 3's key, i.e. one the swarm would accept.  None of them
+    receives anything while the members' plans flow both ways, and vehicle 2 never sees the
+    forged plans (had one arrived, vehicle 3's later, lower sequence numbers would be
+    rejected as replays)."""
+    port = free_port()
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_text("vehicle2:secret2\nvehicle3:secret3\nguest:guest\n")
+
+    def conf(name, user=None, password=None, **extra):
+        c = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}, **extra}
+        if user is not None:
+            c["transport"] = {"auth": {"usrpwd": {"user": user, "password": password,
+                                                  "dictionary_file": str(dictionary)}}}
+        return zenoh_config(config_file=_file(tmp_path, name, c))
+    connect = dict(listen={"endpoints": []}, connect={"endpoints": [f"tcp/127.0.0.1:{port}"]})
+    hub = conf("v2.json5", "vehicle2", "secret2", access_control=_swarm_acl({3: "vehicle3"}),
+               listen={"endpoints": [f"tcp/127.0.0.1:{port}"]})
+    strangers = {"no credentials": conf("anon.json5", **connect),
+                 "wrong password": conf("wrong.json5", "vehicle3", "guess", **connect),
+                 "unknown user": conf("guest.json5", "guest", "guest", **connect)}
+    with PeerBus("alpha", 2).open(hub) as a, \
+            PeerBus("alpha", 3).open(conf("v3.json5", "vehicle3", "secret3", **connect)) as b:
+        _exchange_one_plan(b, a)
+        sessions, heard = {}, {name: [] for name in strangers}
+        try:
+            for name, c in strangers.items():
+                s = sessions[name] = zenoh.open(c)
+                s.declare_subscriber("cg/alpha/**", lambda sample, n=name: heard[n].append(
+                    str(sample.key_expr)), allowed_origin=zenoh.Locality.REMOTE)
+                s.liveliness().declare_subscriber(
+                    "cg/alpha/alive/*", lambda sample, n=name: heard[n].append(
+                        str(sample.key_expr)), history=True)
+                s.put("cg/alpha/plan/3", S.plan(vehicle_id=3, seq=1000).encode(),
+                      congestion_control=zenoh.CongestionControl.BLOCK)
+                s.put("cg/alpha/plan/7", S.plan(vehicle_id=7, seq=1000).encode(),
+                      congestion_control=zenoh.CongestionControl.BLOCK)
+            assert sessions["no credentials"].info.peers_zid() == []
+            assert sessions["wrong password"].info.peers_zid() == []
+            assert len(sessions["unknown user"].info.peers_zid()) == 1   # authenticated...
+            # ...yet, like the others, it hears nothing while the members' plans flow
+            for seq in range(2, 12):
+                a.publish_plan(S.plan(vehicle_id=2, seq=seq))
+                b.publish_plan(S.plan(vehicle_id=3, seq=seq))
+            assert b.wait_until(lambda: b.latest_plan(2) is not None
+                                and b.latest_plan(2).seq == 11, WAIT_S)
+            assert a.wait_until(lambda: a.latest_plan(3) is not None
+                                and a.latest_plan(3).seq == 11, WAIT_S)
+            time.sleep(0.5)   # leave time for anything the ACL would have let through
+            assert heard == {name: [] for name in strangers}
+            c = a.counters()
+            assert c.get("plan.rejected.stale_replayed", 0) == 0      # no seq 1000 arrived
+            assert a.latest_plan(7) is None and set(a.latest_plans()) == {3}
+            assert a.alive() == {2, 3}
+        finally:
+            for s in sessions.values():
+                s.close()
