@@ -29,9 +29,8 @@ import numpy as np
 from flight.cli import int_at_least
 from planner.model import (D_UP_M, is_connected, leader_frame_state, propagate_global,
                            rigidity_eigenvalue, rot_z, sensing_graph)
-from planner.optimize import PlannerConfig
 from planner.spline import InputSpline
-from sim.kinematic import METRICS, EpisodeConfig, plan_episode, replay
+from sim.kinematic import METRICS, EpisodeConfig, experiment_planner, plan_episode, replay
 
 __all__ = ["Protocol", "initial_configurations", "random_paths", "run_protocol", "summarize",
            "markdown_table", "register"]
@@ -78,7 +77,7 @@ class Protocol:
     def paper(cls, n_robots: int, **overrides) -> "Protocol":
         """The paper's setting: N = 6, r = 0.3 Ts for 3 robots; N = 8, r = 0.1 Ts for 8."""
         if n_robots == 8:
-            ep = EpisodeConfig(range_var_factor=0.1, planner=PlannerConfig(n_ctrl=8))
+            ep = EpisodeConfig(range_var_factor=0.1, planner=experiment_planner(n_ctrl=8))
         else:
             ep = EpisodeConfig()
         return cls(n_robots=n_robots, episode=overrides.pop("episode", ep), **overrides)

@@ -26,10 +26,18 @@ from planner.model import D_LOW_M, D_UP_M, KAPPA, leader_frame_state, propagate_
 from planner.safety import RangeGuard, RangeGuardMonitor
 from planner.spline import InputSpline
 
-__all__ = ["EpisodeConfig", "PlannedEpisode", "Replay", "measure_ranges", "plan_episode",
+__all__ = ["EpisodeConfig", "experiment_planner", "PlannedEpisode", "Replay", "measure_ranges", "plan_episode",
            "replay", "METRICS"]
 
 METRICS = ("random", "lambda_min", "same", "trace")
+
+# experiments measure estimation, not real time: a generous solver cap (the daemon's is 0.5 s)
+EXPERIMENT_WALL_CAP_S = 30.0
+
+
+def experiment_planner(**overrides) -> op.PlannerConfig:
+    """The planner configuration of kinematic experiments (the defaults, a 30 s cap)."""
+    return op.PlannerConfig(**{"max_wall_time_s": EXPERIMENT_WALL_CAP_S, **overrides})
 
 
 @dataclass(frozen=True)
@@ -43,8 +51,7 @@ class EpisodeConfig:
     min_horizon_s: float = 1.5         # no replanning when less remains
     d_low_m: float = D_LOW_M
     d_up_m: float = D_UP_M
-    # experiments measure estimation, not real time: a generous cap (the daemon's is 0.5 s)
-    planner: op.PlannerConfig = field(default_factory=lambda: op.PlannerConfig(max_wall_time_s=30.0))
+    planner: op.PlannerConfig = field(default_factory=experiment_planner)
     range_guard: bool = True           # optimized metrics fly with planner.safety's guard
 
     @property

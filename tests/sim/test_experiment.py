@@ -92,3 +92,11 @@ def test_protocol_validation():
         ex.Protocol(metrics=("nope",))
     with pytest.raises(ValueError, match="n_paths"):
         ex.Protocol(n_paths=0)
+
+
+def test_both_paper_protocols_use_the_experiment_solver_cap_not_the_daemons():
+    # the 8-robot protocol once ran with the daemon's 0.5 s cap: 38 of 42 solves timed out
+    three, eight = ex.Protocol.paper(3), ex.Protocol.paper(8)
+    assert eight.episode.planner.n_ctrl == 8 and eight.episode.r_m2 == 0.1 * eight.episode.ts_s
+    assert three.episode.planner.max_wall_time_s == eight.episode.planner.max_wall_time_s
+    assert eight.episode.planner.max_wall_time_s > PlannerConfig().max_wall_time_s
