@@ -329,6 +329,17 @@ def is_spd(P: np.ndarray) -> bool:
     return True
 
 
+def _chol_ok(P: np.ndarray) -> bool:
+    """:func:`is_spd` for a matrix symmetric by construction: finite and Cholesky succeeds."""
+    if not np.isfinite(P).all():
+        return False
+    try:
+        np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
 def predict(x: np.ndarray, P: np.ndarray, x_pred: np.ndarray, F: np.ndarray,
             Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Generic EKF prediction: returns ``(x_pred, F P F^T + Q)`` (symmetrized)."""
@@ -347,6 +358,17 @@ def predict_robot(x_i, P_i, u_i, u_leader, dt_s: float, Q) -> tuple[np.ndarray, 
     return predict(x_i, P_i, x_next, F, Q)
 
 
+def _zoh_displacement(vx: float, vy: float, vz: float, yaw_rate: float, dt_s: float):
+    """Scalar :func:`planner.model.zoh_body_displacement` (same series below |w dt| = 1e-4)."""
+    phi = yaw_rate * dt_s
+    if abs(phi) < 1e-4:
+        phi2 = phi * phi
+        s, c = 1.0 - phi2 / 6.0, phi * (0.5 - phi2 / 24.0)
+    else:
+        s, c = math.sin(phi) / phi, (1.0 - math.cos(phi)) / phi
+    return (dt_s * (s * vx - c * vy), dt_s * (c * vx + s * vy), dt_s * vz)
+
+
 class ZohGroupStep:
     """Exact ZOH step of eq. (2) for all followers at once, for fixed inputs (callable).
 
@@ -361,17 +383,26 @@ class ZohGroupStep:
 
     def __init__(self, inputs, dt_s: float):
         inputs = np.asarray(inputs, dtype=float)
+        self.n_f = inputs.shape[0] - 1
+        self._one = None
+        if self.n_f == 1:
+            # scalar arithmetic: the decentralized filter's hot path (same formulas)
+            (v1x, v1y, v1z, w1), (vix, viy, viz, wi) = inputs.tolist()
+            di, d1 = _zoh_displacement(vix, viy, viz, wi, dt_s), _zoh_displacement(v1x, v1y, v1z, w1, dt_s)
+            self.turn = w1 * dt_s
+            ca, sa = math.cos(self.turn), math.sin(self.turn)
+            self.d_i = np.array([di])
+            self.d_1 = np.array(d1)
+            self.rt = np.array([[ca, sa, 0.0], [-sa, ca, 0.0], [0.0, 0.0, 1.0]])   # R_z(w1 dt)^T
+            self.dyaw = np.array([(wi - w1) * dt_s])
+            self._one = (*di, *d1, ca, sa, (wi - w1) * dt_s)
+            return
         u_f, u_1 = inputs[1:], inputs[0]
-        self.n_f = u_f.shape[0]
         self.d_i = np.stack(zoh_body_displacement(u_f[:, 0], u_f[:, 1], u_f[:, 2], u_f[:, 3], dt_s), axis=1)
         self.d_1 = np.array(zoh_body_displacement(u_1[0], u_1[1], u_1[2], u_1[3], dt_s), dtype=float)
         self.turn = float(u_1[3] * dt_s)
         self.rt = rot_z(self.turn).T
         self.dyaw = (u_f[:, 3] - u_1[3]) * dt_s
-        self._one = None
-        if self.n_f == 1:
-            self._one = (*self.d_i[0].tolist(), *self.d_1.tolist(), float(self.rt[0, 0]),
-                         float(self.rt[0, 1]), float(self.dyaw[0]))
 
     def __call__(self, x) -> tuple[np.ndarray, np.ndarray]:
         if self.n_f == 1:
@@ -491,7 +522,8 @@ def joseph_update(P, K, H, R) -> np.ndarray:
 
 
 def iterated_update(x, P, z, h_fn: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], R, *,
-                    n_iterations: int = 5, tol: float = 1e-7, wrap_yaw: bool = True):
+                    n_iterations: int = 5, tol: float = 1e-7, wrap_yaw: bool = True,
+                    first: tuple[np.ndarray, np.ndarray] | None = None):
     """Iterated EKF (Gauss-Newton) update of a vector of measurements.
 
     Iterates ``x_{k+1} = x_prior + K_k (z - h(x_k) - H_k (x_prior - x_k))`` with
@@ -501,7 +533,8 @@ def iterated_update(x, P, z, h_fn: Callable[[np.ndarray], tuple[np.ndarray, np.n
     Parameters
     ----------
     x (n,), P (n, n) prior; z (m,) measurements; h_fn(x) -> (h (m,), H (m, n)); R (m, m).
-    Yaw components (every 4th from index 3) are wrapped when ``wrap_yaw``.
+    Yaw components (every 4th from index 3) are wrapped when ``wrap_yaw``.  ``first``: the
+    caller's ``h_fn(x)`` if it has it (saves one evaluation).
 
     Returns
     -------
@@ -515,11 +548,10 @@ def iterated_update(x, P, z, h_fn: Callable[[np.ndarray], tuple[np.ndarray, np.n
     x_k = x_prior.copy()
     done = 0
     for done in range(1, n_iterations + 1):
-        h, H = h_fn(x_k)
+        h, H = h_fn(x_k) if (done > 1 or first is None) else first
         PHt = P @ H.T
         S = H @ PHt + R
-        cho = np.linalg.cholesky(0.5 * (S + S.T))
-        K = np.linalg.solve(cho.T, np.linalg.solve(cho, PHt.T)).T
+        K = np.linalg.solve(S, PHt.T).T          # P H^T S^-1 (S symmetric positive definite)
         x_new = x_prior + K @ (z - h - H @ (x_prior - x_k))
         step = float(np.max(np.abs(x_new - x_k)))
         x_k = x_new
@@ -657,7 +689,8 @@ class _BatchProblem:
         return block_diag(blocks, format="csr")
 
     def ranges(self, x0, rows=None, want_jac: bool = False):
-        """Predicted ranges h (of ``rows``, default all) and, optionally, dh/dx(t0)."""
+        """Predicted ranges h (of ``rows``, default all) and dh/dx(t0) (``want_jac``), or, if
+        not ``want_jac``, the intermediate terms that :meth:`jacobian` completes."""
         X = np.asarray(x0, dtype=float).reshape(self.n_f, KAPPA)
         S = self.S if rows is None else self.S[rows]
         a_r = self.a_r if rows is None else self.a_r[rows]
@@ -670,14 +703,18 @@ class _BatchProblem:
         diff[:, 1] += np.einsum("rf,rf->r", S, ra_y)
         diff[:, 2] += np.einsum("rf,rf->r", S, a_r[..., 2])
         h = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        if not want_jac:
-            return h, None
+        parts = (S, diff, h, ra_x, ra_y)
+        return (h, self.jacobian(parts)) if want_jac else (h, parts)
+
+    def jacobian(self, parts) -> np.ndarray:
+        """dh/dx(t0) (m, n) from the terms of :meth:`ranges` at the same x(t0)."""
+        S, diff, h, ra_x, ra_y = parts
         u = diff / np.maximum(h, _MIN_RANGE_M)[:, None]
         H = np.empty((S.shape[0], self.n_f, KAPPA))
         H[:, :, :3] = S[:, :, None] * u[:, None, :]
         # d/dpsi R_z(psi) a = (-(R a)_y, (R a)_x, 0)
         H[:, :, 3] = S * (u[:, 1:2] * ra_x - u[:, 0:1] * ra_y)
-        return h, H.reshape(S.shape[0], self.n)
+        return H.reshape(S.shape[0], self.n)
 
     def states(self, x0) -> np.ndarray:
         """x(t_k), k = 0..K, along the deterministic trajectory from x0: (K+1, n_f, 4)."""
@@ -702,16 +739,19 @@ def _prior_residual(x0, x_prior):
     return d
 
 
-def _batch_eval(prob: _BatchProblem, x0, x_prior, L0inv, rows, W, want_jac: bool):
-    """Whitened residuals (and Jacobian w.r.t. x0) of the batch problem, kept ``rows`` only:
+def _batch_eval(prob: _BatchProblem, x0, x_prior, L0inv, rows, W):
+    """Whitened residuals of the batch problem (kept ``rows`` only) and a function giving
+    their Jacobian w.r.t. x0 (only evaluated for accepted steps):
     ``r = [L0^-1 (x0 - x_prior); W (z - h(x(x0)))]``, ``J = [L0^-1; -W dh/dx0]``."""
-    h, H = prob.ranges(x0, rows, want_jac)
+    h, parts = prob.ranges(x0, rows)
     r = np.concatenate([L0inv @ _prior_residual(x0, x_prior), W * (prob.z[rows] - h)
                         if isinstance(W, np.ndarray) else W @ (prob.z[rows] - h)])
-    if not want_jac:
-        return r, None
-    JH = W[:, None] * H if isinstance(W, np.ndarray) else W @ H
-    return r, np.vstack([L0inv, -JH])
+
+    def jac():
+        H = prob.jacobian(parts)
+        JH = W[:, None] * H if isinstance(W, np.ndarray) else W @ H
+        return np.vstack([L0inv, -JH])
+    return r, jac
 
 
 def _lm_solve(prob: _BatchProblem, x0, x_prior, L0inv, mask, max_iterations, gate_sigma, tol):
@@ -724,7 +764,8 @@ def _lm_solve(prob: _BatchProblem, x0, x_prior, L0inv, mask, max_iterations, gat
         lam = 1e-4
         rows = np.flatnonzero(mask)
         W = prob.whitener(mask)
-        r, J = _batch_eval(prob, x0, x_prior, L0inv, rows, W, True)
+        r, jac = _batch_eval(prob, x0, x_prior, L0inv, rows, W)
+        J = jac()
         cost = float(r @ r)
         for _ in range(max_iterations):
             total_iter += 1
@@ -737,7 +778,7 @@ def _lm_solve(prob: _BatchProblem, x0, x_prior, L0inv, mask, max_iterations, gat
                 continue
             x_try = x0 + delta
             x_try[3::KAPPA] = wrap_angle(x_try[3::KAPPA])
-            r_try, _ = _batch_eval(prob, x_try, x_prior, L0inv, rows, W, False)
+            r_try, jac = _batch_eval(prob, x_try, x_prior, L0inv, rows, W)
             c_try = float(r_try @ r_try)
             if c_try <= cost:
                 small = cost - c_try < tol * max(1.0, cost) or np.max(np.abs(delta)) < 1e-9
@@ -745,7 +786,7 @@ def _lm_solve(prob: _BatchProblem, x0, x_prior, L0inv, mask, max_iterations, gat
                 lam = max(lam * 0.1, 1e-9)
                 if small:
                     break
-                r, J = _batch_eval(prob, x0, x_prior, L0inv, rows, W, True)
+                r, J = r_try, jac()
             else:
                 lam *= 10.0
                 if lam > 1e8:
@@ -846,8 +887,10 @@ def _covariance_along(prob: _BatchProblem, x0, P0, mask) -> np.ndarray:
         m = mask[sl]
         if not m.any():
             continue
-        H = H_all[sl][m]
-        Rm = R[np.ix_(m, m)]
+        if m.all():
+            H, Rm = H_all[sl], R
+        else:
+            H, Rm = H_all[sl][m], R[np.ix_(m, m)]
         PHt = P @ H.T
         K = np.linalg.solve(H @ PHt + Rm, PHt.T).T
         P = joseph_update(P, K, H, Rm)
@@ -855,9 +898,8 @@ def _covariance_along(prob: _BatchProblem, x0, P0, mask) -> np.ndarray:
     return P
 
 
-def _first_estimate(h_fn, x_lin):
-    """h at the argument, Jacobian at the fixed linearization point x_lin (FEJ)."""
-    H_lin = h_fn(x_lin)[1]
+def _first_estimate(h_fn, H_lin):
+    """h at the argument, the Jacobian H_lin at the fixed linearization point (FEJ)."""
 
     def h_fej(x):
         return h_fn(x)[0], H_lin
@@ -988,7 +1030,7 @@ class _FilterBase:
 
     def _predict_checked(self, x_new: np.ndarray, P_new: np.ndarray, dt: float,
                          step_fn, Q, x_lin_next=None) -> bool:
-        if not (np.all(np.isfinite(x_new)) and is_spd(P_new)):
+        if not (np.isfinite(x_new).all() and _chol_ok(P_new)):
             return False
         self.x, self.P = x_new, P_new
         if x_lin_next is not None:
@@ -1068,12 +1110,13 @@ class _FilterBase:
             self.n_linearization_resets += 1
 
     def _apply(self, z, h_fn, R_eff, statuses: list[UpdateStatus], idx: list[int],
-               ci_mask: np.ndarray | None = None, geometry=None):
+               ci_mask: np.ndarray | None = None, geometry=None, prior_eval=None):
         """Gate the screened measurements ``idx`` at the prior, then update with the rest.
 
         ``ci_mask`` (per screened measurement) marks those fused by covariance intersection
         (decentralized neighbour ranges); the others get the iterated EKF update first.
-        ``geometry = (S, c)`` describes them for the history (:class:`BatchHistory`).
+        ``geometry = (S, c)`` describes them for the history (:class:`BatchHistory`);
+        ``prior_eval`` is ``h_fn(self.x)`` if the caller has it.
         """
         m = len(statuses)
         nu_all = np.full(m, np.nan)
@@ -1087,10 +1130,12 @@ class _FilterBase:
         if ci_mask is None:
             ci_mask = np.zeros(len(idx), dtype=bool)
         n_iter = self.config.n_iterations
+        h0, H0 = h_fn(self.x) if prior_eval is None else prior_eval
         if self._x_lin is not None:
-            h_fn = _first_estimate(h_fn, self._x_lin)
+            H_lin = h_fn(self._x_lin)[1]
+            h_fn = _first_estimate(h_fn, H_lin)
+            H0 = H_lin
             n_iter = 1
-        h0, H0 = h_fn(self.x)
         S0 = np.einsum("ij,jk,ik->i", H0, self.P, H0) + np.diag(R_eff)
         nu0 = z - h0
         m2, ok = innovation_gate(nu0, S0, self.config.gate_threshold)
@@ -1104,20 +1149,22 @@ class _FilterBase:
             self._history.add_ranges(S[exact], c[exact], z[exact].copy(),
                                      np.array(R_eff[np.ix_(exact, exact)], dtype=float))
         iters = 0
+        x_eval = self.x             # h0, H0 are h_fn at x_eval
         for group, use_ci in ((np.flatnonzero(ok & ~ci_mask), False), (np.flatnonzero(ok & ci_mask), True)):
             if not group.size:
                 continue
             h_sub = _subset(h_fn, group)
             R_sub = R_eff[np.ix_(group, group)]
             try:
+                first = (h0[group], H0[group]) if self.x is x_eval else h_sub(self.x)
                 P_use, R_use = self.P, R_sub
                 if use_ci:
-                    omega = ci_weight(self.P, h_sub(self.x)[1], R_sub)
+                    omega = ci_weight(self.P, first[1], R_sub)
                     P_use, R_use = self.P / omega, R_sub / (1.0 - omega)
                 x_new, P_new, it = iterated_update(
-                    self.x, P_use, z[group], h_sub, R_use, n_iterations=n_iter)
+                    self.x, P_use, z[group], h_sub, R_use, n_iterations=n_iter, first=first)
                 iters = max(iters, it)
-                good = np.all(np.isfinite(x_new)) and is_spd(P_new)
+                good = np.isfinite(x_new).all() and _chol_ok(P_new)
             except (np.linalg.LinAlgError, ValueError):
                 good = False
             if good:
@@ -1258,7 +1305,7 @@ class DecentralizedEKF(_FilterBase):
             return h, H
 
         # considered neighbour covariance, at the prior linearization (H_j = -H_i)
-        _, H0 = h_fn(self.x)
+        h0, H0 = h_fn(self.x)
         R_eff = np.eye(m) * self._r_now()
         ids = np.asarray(nbr_id)
         for j in set(nbr_id):
@@ -1269,22 +1316,23 @@ class DecentralizedEKF(_FilterBase):
             Hj = -H0[rows, :3]
             R_eff[np.ix_(rows, rows)] += cfg.neighbor_cov_scale * (Hj @ Pj @ Hj.T)
         # a range at ~0 gives no direction
-        for k in range(m):
-            if np.linalg.norm(self.x[:3] - pos_n[k]) < _MIN_RANGE_M:
-                statuses[idx[k]] = UpdateStatus.REJECTED_DEGENERATE
+        for k in np.flatnonzero(h0 < _MIN_RANGE_M):
+            statuses[idx[k]] = UpdateStatus.REJECTED_DEGENERATE
         good = [k for k in range(m) if statuses[idx[k]] is UpdateStatus.ACCEPTED]
         if len(good) < m:
             sel = np.asarray(good, dtype=int)
             z = [z[k] for k in good]
             pos_n = pos_n[sel]
             R_eff = R_eff[np.ix_(sel, sel)]
+            h0, H0 = h0[sel], H0[sel]
             idx = [idx[k] for k in good]
             m = len(good)
         ci_mask = (np.asarray(nbr_id) > 0) if cfg.neighbor_fusion == "ci" else None
         if ci_mask is not None and len(good) < len(nbr_id):
             ci_mask = ci_mask[np.asarray(good, dtype=int)]
         geometry = (np.ones((m, 1)), -pos_n)
-        return self._apply(np.asarray(z), h_fn, R_eff, statuses, idx, ci_mask, geometry)
+        return self._apply(np.asarray(z), h_fn, R_eff, statuses, idx, ci_mask, geometry,
+                           prior_eval=(h0, H0) if m else None)
 
     def update_range(self, range_m: float, neighbor: int, x_neighbor=None, p_neighbor=None,
                      t_s: float | None = None, t_neighbor_s: float | None = None) -> UpdateResult:
