@@ -80,8 +80,9 @@ class Model:
             return None, "wrong_sender"
         if isinstance(msg, LeaderTwist) and msg.vehicle_id != LEADER:
             return None, "not_leader"
-        order = msg.seq if isinstance(msg, Plan) else msg.step if isinstance(msg, Clock) \
-            else msg.t_s
+        # a plan's seq, a lockstep step (clock and tick acknowledgements), else the time
+        order = msg.seq if isinstance(msg, Plan) else getattr(msg, "step", None)
+        order = msg.t_s if order is None else order
         rk = (kind, msg.measurer_id, msg.peer_id) if isinstance(msg, Range) else (kind, sender)
         if rk in self.last and not order > self.last[rk]:
             return None, "stale_replayed"
