@@ -760,6 +760,28 @@ class VehicleLink:
         return LinkStats(self._packets_sent, self._packets_received, self._bad_packets,
                          self._ignored_other, self._signing_stats, rejected)
 
+    def counters(self) -> dict[str, int]:
+        """The receive path's counters as flat names that fit a Status message
+        (``[a-z0-9_.-]``, <= 48 chars): ``mavlink.received``, ``mavlink.sent``,
+        ``mavlink.bad_packets``, ``mavlink.ignored_other_system``,
+        ``mavlink.rejected.<reason>`` (:data:`RX_REJECT_REASONS`) and, with signing,
+        ``mavlink.signing.accepted``, ``mavlink.signing.accepted_unsigned`` and
+        ``mavlink.signing.rejected.<bad_signature|replay|old_new_stream|unsigned>``."""
+        s = self.stats()
+        out = {"mavlink.received": s.packets_received, "mavlink.sent": s.packets_sent,
+               "mavlink.bad_packets": s.bad_packets,
+               "mavlink.ignored_other_system": s.ignored_other_system}
+        out.update({f"mavlink.rejected.{r}": n for r, n in s.rejected.items()})
+        if s.signing is not None:
+            g = s.signing
+            out.update({"mavlink.signing.accepted": g.accepted,
+                        "mavlink.signing.accepted_unsigned": g.accepted_unsigned,
+                        "mavlink.signing.rejected.bad_signature": g.rejected_bad_signature,
+                        "mavlink.signing.rejected.replay": g.rejected_replay,
+                        "mavlink.signing.rejected.old_new_stream": g.rejected_old_new_stream,
+                        "mavlink.signing.rejected.unsigned": g.rejected_unsigned})
+        return out
+
     def wait_telemetry(self, predicate: Callable[[TelemetrySnapshot], bool],
                        timeout_s: float) -> TelemetrySnapshot:
         """Block until ``predicate(snapshot)`` holds (re-checked on every received message).

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import random
+import re
 import socket
 import struct
 import time
@@ -280,6 +281,13 @@ def test_hostile_datagrams_against_a_signed_link(make_pair, tmp_path):
     veh.vel_body_frd_m_s = (0.7, 0.0, 0.0)
     _run_fuzz(link, veh, key)
     assert link.stats().signing.rejected_replay == 0
+    # the same counts as flat names a Status message can carry
+    counters = link.counters()
+    assert all(re.fullmatch(r"[a-z0-9_.\-]{1,48}", name) for name in counters), counters
+    assert counters["mavlink.signing.rejected.unsigned"] == \
+        link.stats().signing.rejected_unsigned > 0
+    assert counters["mavlink.bad_packets"] >= counters["mavlink.signing.rejected.unsigned"]
+    assert {f"mavlink.rejected.{r}" for r in link.stats().rejected} <= set(counters)
 
 
 def test_a_two_byte_datagram_does_not_swallow_the_next_genuine_packet(make_pair):
