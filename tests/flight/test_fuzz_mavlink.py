@@ -410,3 +410,37 @@ def test_unknown_message_ids_are_refused_even_unsigned_on_a_signed_link(make_pai
     finally:
         veh.paused.clear()
         attacker.close()
+
+
+def test_replayed_signed_packets_are_refused_over_udp(make_pair, tmp_path):
+    """Genuine packets of the vehicle, recorded by our own .tlog and sent again verbatim by
+    a stranger, are refused as replays and counted; the telemetry they carry is not taken
+    again (a replayed ATTITUDE from the past would otherwise roll the attitude back)."""
+    from flight.tlog import read_tlog
+    key = bytes(range(32))
+    write_key(tmp_path / "k.key", key)
+    tlog = tmp_path / "rx.tlog"
+    link, veh = make_pair(link=dict(signing=SigningConfig(tmp_path / "k.key"), tlog_path=tlog),
+                          vehicle=dict(signing_key=key, telemetry_hz=50.0))
+    veh.yaw_ned_rad = 0.5
+    link.wait_telemetry(lambda s: s.attitude.value is not None
+                        and abs(s.attitude.value.yaw_ned_rad - 0.5) < 1e-6, 2.0)
+    old = [r.raw for r in read_tlog(tlog) if r.msg.get_srcSystem() == 1
+           and r.msg.get_srcComponent() == 1 and r.msg.get_type() == "ATTITUDE"]
+    assert old
+    veh.yaw_ned_rad = -1.0
+    link.wait_telemetry(lambda s: abs(s.attitude.value.yaw_ned_rad + 1.0) < 1e-6, 2.0)
+    veh.paused.set()                 # no fresh genuine attitude from here on
+    time.sleep(0.1)
+    stats = link.stats().signing
+    replays = stats.rejected_replay
+    attacker = Attacker(link, key)
+    try:
+        for raw in old[:20]:
+            attacker.send(raw)
+        attacker.sync()
+    finally:
+        veh.paused.clear()
+        attacker.close()
+    assert stats.rejected_replay - replays == len(old[:20])
+    assert link.telemetry().attitude.value.yaw_ned_rad == pytest.approx(-1.0, abs=1e-6)

@@ -164,7 +164,7 @@ def offers(draw):
     sender = None if kind is Kind.CLOCK else (msg.measurer_id if kind is Kind.RANGE
                                                else msg.vehicle_id)
     which = draw(st.sampled_from(["valid"] * 4 + ["other_sender", "other_kind", "bad_chunk",
-                                                  "mutated", "mutated"]))
+                                                  "other_swarm", "mutated", "mutated"]))
     key = key_of(kind, sender)
     if which == "other_sender" and kind is not Kind.CLOCK:
         key = key_of(kind, draw(st.integers(1, 6).filter(lambda i: i != sender)))
@@ -175,6 +175,9 @@ def offers(draw):
         kind = Kind.CLOCK if kind is Kind.CLOCK else kind
         key = (f"cg/{SWARM}/clock/x" if kind is Kind.CLOCK else
                key_of(kind, draw(st.sampled_from(["0", "03", "70000", "x", "-1", "1e3"]))))
+    elif which == "other_swarm":   # offered anyway (a bus never subscribes to it): bad_key
+        key = key.replace(f"cg/{SWARM}/", draw(st.sampled_from(["cg/beta/", "cg/alphabet/",
+                                                                "xx/alpha/"])), 1)
     elif which == "mutated":
         payload = draw(mutate(payload))
     return kind, key, payload
@@ -290,7 +293,8 @@ def test_a_real_bus_delivers_exactly_what_the_rules_allow(net):
                 continue
             kind, key, payload = item
             raw.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
-            if kind is Kind.CLOCK and key != f"cg/{SWARM}/clock":
+            if not key.startswith(f"cg/{SWARM}/") or (
+                    kind is Kind.CLOCK and key != f"cg/{SWARM}/clock"):
                 continue                # matches no subscription of the bus
             on_alpha += 1
             want, outcome = model.offer(kind, key, payload, via_bus=True)
