@@ -403,8 +403,11 @@ def discard_partial_frame(codec) -> int:
     For datagram links (UDP) only: a frame never spans two datagrams, so bytes left after
     :func:`parse_datagram` are a truncated or hostile frame whose claimed length would
     otherwise swallow the start of the next datagram.  (pymavlink keeps them in ``buf``
-    from ``buf_index`` on and remembers the length it expects in ``expected_length``.)
+    from ``buf_index`` on and remembers the length it expects in ``expected_length``; a
+    codec without those internals is left alone and 0 returned.)
     """
+    if not all(hasattr(codec, a) for a in ("buf", "buf_index", "expected_length", "buf_len")):
+        return 0
     left = codec.buf_len()
     codec.buf = bytearray()
     codec.buf_index = 0
@@ -417,8 +420,12 @@ def compact_parser(codec, threshold_bytes: int = 4096) -> None:
 
     pymavlink 2.4.50 empties its buffer only when nothing is left in it, so on a stream
     that always ends mid-frame (TCP, serial; or garbage ending in a frame header) the
-    consumed prefix grows without bound.  Keeps the unparsed tail.
+    consumed prefix grows without bound.  Keeps the unparsed tail.  (No-op on a codec
+    without pymavlink's ``buf`` / ``buf_index``.)
     """
+    if not isinstance(getattr(codec, "buf", None), bytearray) \
+            or not isinstance(getattr(codec, "buf_index", None), int):
+        return
     if codec.buf_index > threshold_bytes:
         del codec.buf[:codec.buf_index]
         codec.buf_index = 0
