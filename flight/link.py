@@ -37,6 +37,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -75,6 +76,9 @@ __all__ = [
     "Setpoint",
     "SetpointSource",
     "SetpointStreamer",
+    "ReceiveMonitor",
+    "TickedCommand",
+    "TickedOffboardEngagement",
     "velocity_setpoint_message",
 ]
 
@@ -950,10 +954,17 @@ class VehicleLink:
         if flavour is Autopilot.PX4:
             if not streamer.is_streaming:
                 streamer.start()
-            remaining = self.config.offboard_warmup_s - streamer.streaming_for_s()
-            if remaining > 0:
-                if self._stop.wait(remaining + 0.02):
-                    raise FlightError("link closed while waiting for the setpoint warm-up")
+            if streamer.config.tick_driven:
+                # link-clock time: it passes only while the owner ticks (and pumps)
+                while streamer.is_streaming and \
+                        streamer.streaming_for_s() < self.config.offboard_warmup_s:
+                    if self._stop.wait(0.01):
+                        raise FlightError("link closed while waiting for the setpoint warm-up")
+            else:
+                remaining = self.config.offboard_warmup_s - streamer.streaming_for_s()
+                if remaining > 0:
+                    if self._stop.wait(remaining + 0.02):
+                        raise FlightError("link closed while waiting for the setpoint warm-up")
             if not streamer.is_streaming:
                 raise OrderError("setpoint stream stopped during warm-up (stale source?)")
         mode_result = self.set_mode(mode)
@@ -967,6 +978,10 @@ class VehicleLink:
         GLOBAL_POSITION_INT has given the home altitude it is added, otherwise the relative
         altitude is sent as is (a warning is logged).
         """
+        return self._command_long(*self.takeoff_command(altitude_m))
+
+    def takeoff_command(self, altitude_m: float) -> tuple[int, tuple[float, ...], str]:
+        """(command, params, name) of :meth:`takeoff` (also for :class:`TickedCommand`)."""
         alt = float(altitude_m)
         if not (math.isfinite(alt) and 0.0 < alt <= 500.0):
             raise ValueError(f"takeoff altitude must be in (0, 500] m, got {altitude_m}")
@@ -978,9 +993,8 @@ class VehicleLink:
             else:
                 log.warning("takeoff: PX4 home altitude unknown (no GLOBAL_POSITION_INT); "
                             "sending %.2f m as is", alt)
-        return self._command_long(protocol.MAV_CMD_NAV_TAKEOFF,
-                                  (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, p7),
-                                  f"takeoff to {alt:.2f} m")
+        return (protocol.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, p7),
+                f"takeoff to {alt:.2f} m")
 
     def land(self) -> CommandResult:
         """Land where the vehicle is (LAND mode on both flavours)."""
@@ -1077,11 +1091,18 @@ class StreamerConfig:
     brake_s : float
         How long zero velocity is sent before the stream stops, so the autopilot's own
         failsafe (PX4 COM_OF_LOSS_T, ArduCopter GUID_TIMEOUT) takes over.
+    tick_driven : bool
+        False (default, flights): the stream has its own thread sending at ``rate_hz`` of
+        wall time.  True (lockstep simulation): no thread; the owner calls
+        :meth:`SetpointStreamer.pump` once per tick and the rate, the streaming time
+        (``streaming_for_s``, hence the OFFBOARD warm-up) and the brake are measured on the
+        link clock, so the MAVLink traffic is a function of simulation time only.
     """
 
     rate_hz: float = 20.0
     deadline_s: float = 0.5
     brake_s: float = 0.5
+    tick_driven: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and 5.0 <= self.rate_hz <= 100.0):
@@ -1129,6 +1150,7 @@ class SetpointStreamer:
         self._streaming_since: float | None = None
         self._brake_started: float | None = None
         self._hold_zero_until = -math.inf
+        self._last_pump_s: float | None = None
         self.sent_count = 0
         self.zero_sent_count = 0
 
@@ -1152,12 +1174,18 @@ class SetpointStreamer:
         """True while setpoints go out (streaming or braking)."""
         return self.status in (StreamStatus.STREAMING, StreamStatus.BRAKING)
 
+    def _since_clock(self) -> float:
+        """The clock ``streaming_for_s`` is measured on: the link clock when tick-driven,
+        the wall clock (monotonic) otherwise."""
+        return self.link.clock() if self.config.tick_driven else time.monotonic()
+
     def streaming_for_s(self) -> float:
-        """Wall time since this stream (re)started sending; 0 when not streaming."""
+        """Time since this stream (re)started sending (wall time; link-clock time when
+        tick-driven); 0 when not streaming."""
         since = self._streaming_since
         if since is None or not self.is_streaming:
             return 0.0
-        return time.monotonic() - since
+        return self._since_clock() - since
 
     def update(self, vel_body_flu_m_s, yaw_rate_flu_rad_s: float, stamp_s: float) -> Setpoint:
         """Give the stream a new command (see :meth:`SetpointSource.update`).
@@ -1195,16 +1223,21 @@ class SetpointStreamer:
         self.link._require_connected()
         if self._thread is not None and self._thread.is_alive():
             return
+        if self.config.tick_driven and self.status is StreamStatus.STREAMING:
+            return
         now = self.link.clock()
         sp = self.source.latest()
         if sp is None or now - sp.stamp_s > self.config.deadline_s:
             self.source.update(ZERO_VELOCITY, 0.0, now)
         self._stop.clear()
         self._brake_started = None
-        self._streaming_since = time.monotonic()
+        self._last_pump_s = None
+        self._streaming_since = self._since_clock()
         self._set_status(StreamStatus.STREAMING)
         if self not in self.link._streamers:
             self.link._streamers.append(self)
+        if self.config.tick_driven:
+            return   # the owner pumps
         self._thread = threading.Thread(target=self._run, name="setpoint-stream", daemon=True)
         self._thread.start()
 
@@ -1250,6 +1283,40 @@ class SetpointStreamer:
         log.error("setpoint stream stopped: source stale; autopilot failsafe takes over")
         return None
 
+    def pump(self) -> Setpoint | None:
+        """Tick-driven streams: send the setpoint due at the link clock's now (at most one
+        per ``1 / rate_hz`` of link-clock time; a tick of exactly that period sends one).
+
+        Returns the setpoint sent, or None (not streaming, not due, or stopped stale).
+        """
+        if not self.config.tick_driven:
+            raise RuntimeError("pump() is for tick-driven streams (StreamerConfig.tick_driven)")
+        if self._stop.is_set() or not self.is_streaming:
+            return None
+        now = self.link.clock()
+        period = 1.0 / self.config.rate_hz
+        if self._last_pump_s is not None and now - self._last_pump_s < period - 1e-6:
+            return None
+        self._last_pump_s = now
+        sp = self.step(now)
+        if sp is None:
+            self._streaming_since = None
+            return None
+        return sp if self._send(sp) else None
+
+    def _send(self, sp: Setpoint) -> bool:
+        """Send one setpoint; False if the link is gone (the stream ends)."""
+        try:
+            self.link.send_velocity_setpoint(sp.vel_body_flu_m_s, sp.yaw_rate_flu_rad_s)
+            self.sent_count += 1
+            if sp.vel_body_flu_m_s == ZERO_VELOCITY and self._brake_started is not None:
+                self.zero_sent_count += 1
+        except FlightError:
+            return False
+        except OSError as exc:
+            log.warning("setpoint send failed: %s", exc)
+        return True
+
     def _run(self) -> None:
         period = 1.0 / self.config.rate_hz
         next_t = time.monotonic()
@@ -1258,15 +1325,8 @@ class SetpointStreamer:
             if sp is None:
                 self._streaming_since = None
                 return
-            try:
-                self.link.send_velocity_setpoint(sp.vel_body_flu_m_s, sp.yaw_rate_flu_rad_s)
-                self.sent_count += 1
-                if sp.vel_body_flu_m_s == ZERO_VELOCITY and self._brake_started is not None:
-                    self.zero_sent_count += 1
-            except FlightError:
+            if not self._send(sp):
                 return
-            except OSError as exc:
-                log.warning("setpoint send failed: %s", exc)
             next_t += period
             delay = next_t - time.monotonic()
             if delay < -period:  # overran by more than a period: resynchronize, don't burst
@@ -1274,3 +1334,181 @@ class SetpointStreamer:
                 delay = 0.0
             if self._stop.wait(max(delay, 0.0)):
                 return
+
+
+# --- tick-driven commands (lockstep simulation) ---------------------------------------------
+class ReceiveMonitor:
+    """Lockstep simulation: tells when a link's receive thread has handled every datagram
+    waiting on its UDP socket, so that a tick reads exactly what the simulator sent before
+    it (the thread counts as busy from the moment a datagram is known to be there until
+    it asks for the next one).  Wraps the transport's ``recv``; other transports: no-op.
+    """
+
+    def __init__(self, link: VehicleLink) -> None:
+        transport = link._transport
+        self._sock = getattr(transport, "_sock", None) if transport is not None else None
+        self._orig = transport.recv if transport is not None else None
+        self._cond = threading.Condition()
+        self._busy = False
+        if self._sock is not None and getattr(transport, "datagram", False):
+            transport.recv = self._recv
+        else:
+            self._sock = None
+
+    def _readable(self) -> bool:
+        try:
+            return bool(select.select([self._sock], [], [], 0)[0])
+        except (OSError, ValueError):
+            return False
+
+    def _recv(self, timeout_s: float) -> bytes:
+        with self._cond:
+            self._busy = False
+            self._cond.notify_all()
+        try:
+            ready = select.select([self._sock], [], [], timeout_s)[0]
+        except (OSError, ValueError):
+            return self._orig(0.0)
+        if not ready:
+            return b""
+        with self._cond:
+            self._busy = True   # before the datagram leaves the socket
+        return self._orig(0.0)
+
+    def drained(self, timeout_s: float) -> bool:
+        """Block until no datagram waits and none is being handled (True), or timeout."""
+        if self._sock is None:
+            return True
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._busy or self._readable():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.002))
+        return True
+
+
+class TickedCommand:
+    """One COMMAND_LONG driven by its owner's ticks on the link clock.
+
+    For lockstep simulation, where a blocking wait for the COMMAND_ACK would hold up the
+    very simulation that produces it, and where a command sent from a thread of its own
+    would reach the vehicle at a load-dependent simulation step.  :meth:`poll` sends the
+    command on its first call; later calls take its COMMAND_ACK; without one within
+    ``LinkConfig.ack_timeout_s`` of link-clock time, or on TEMPORARILY_REJECTED, it is sent
+    again, up to ``LinkConfig.command_retries`` times (the blocking commands' rules).
+    """
+
+    def __init__(self, link: VehicleLink, command: int, params: tuple[float, ...],
+                 name: str) -> None:
+        link._require_connected()
+        if link._target_component is None:
+            raise FlightError(f"{name}: vehicle component unknown; call wait_heartbeat() "
+                              "first or set LinkConfig.target_component")
+        self.link = link
+        self.command = int(command)
+        self.params = tuple(params) + (0.0,) * (7 - len(params))
+        self.name = name
+        self.attempts = 0
+        self._first_s: float | None = None
+        self._sent_s: float | None = None
+
+    def _send(self, now: float) -> None:
+        link = self.link
+        with link._cond:
+            link._acks = [a for a in link._acks if a.command != self.command]
+        link.send_message(mavlink2.MAVLink_command_long_message(
+            link.config.target_system, link._target_component, self.command, self.attempts,
+            *self.params))
+        self.attempts += 1
+        self._sent_s = now
+        if self._first_s is None:
+            self._first_s = now
+
+    def poll(self) -> CommandResult | None:
+        """Advance at the link clock's now: the result once accepted, None while pending.
+
+        Raises
+        ------
+        CommandError
+            Refused, or unanswered after every attempt.
+        """
+        link = self.link
+        now = link.clock()
+        if self._sent_s is None:
+            self._send(now)
+            return None
+        with link._cond:
+            ack = link._take_ack(self.command, link._mav.srcSystem, link._mav.srcComponent)
+        if ack is not None:
+            status = CommandStatus.from_result(ack.result)
+            if status is CommandStatus.IN_PROGRESS:
+                self._sent_s = now
+                return None
+        elif now - self._sent_s < link.config.ack_timeout_s:
+            return None
+        else:
+            status = CommandStatus.NO_ACK
+        result = CommandResult(self.command, self.name, status, self.attempts,
+                               now - self._first_s)
+        if status in (CommandStatus.NO_ACK, CommandStatus.TEMPORARILY_REJECTED):
+            if self.attempts <= link.config.command_retries:
+                log.info("%s: %s on attempt %d", self.name, status.name, self.attempts)
+                self._send(now)
+                return None
+        if not result.ok:
+            raise CommandError(result)
+        log.info("%s: accepted (%d attempt(s), %.3f s of link time)", self.name,
+                 self.attempts, result.elapsed_s)
+        return result
+
+
+class TickedOffboardEngagement:
+    """:meth:`VehicleLink.engage_offboard` driven by ticks (see :class:`TickedCommand`): the
+    PX4 order (stream for ``offboard_warmup_s`` of link-clock time, OFFBOARD, arm), one
+    :meth:`poll` per tick; the streamer must be tick-driven (PX4) and pumped by the owner.
+    """
+
+    def __init__(self, link: VehicleLink, streamer: SetpointStreamer) -> None:
+        if streamer.link is not link:
+            raise ValueError("engagement: the streamer belongs to another link")
+        flavour = link.autopilot
+        mode = protocol.EXTERNAL_CONTROL_MODE.get(flavour)
+        if mode is None:
+            raise ValueError("engagement: autopilot flavour unknown; call wait_heartbeat()")
+        if flavour is Autopilot.PX4 and not streamer.config.tick_driven:
+            raise ValueError("engagement: PX4 needs a tick-driven streamer here")
+        cfg = link.config
+        self.link, self.streamer, self.mode = link, streamer, mode.upper()
+        self._params = protocol.mode_command_params(flavour, mode)
+        self._px4 = flavour is Autopilot.PX4
+        streamer.hold_zero(cfg.offboard_warmup_s
+                           + 2 * (cfg.command_retries + 1) * cfg.ack_timeout_s
+                           + streamer.config.deadline_s)
+        if self._px4 and not streamer.is_streaming:
+            streamer.start()
+        self._cmd: TickedCommand | None = None
+        self._mode_result: CommandResult | None = None
+
+    def poll(self) -> tuple[CommandResult, CommandResult] | None:
+        """(mode result, arm result) once armed in the external-control mode; None while
+        pending.  Raises CommandError / OrderError like ``engage_offboard``."""
+        if self._cmd is None:
+            if self._px4:
+                if not self.streamer.is_streaming:
+                    raise OrderError("setpoint stream stopped during warm-up (stale source?)")
+                if self.streamer.streaming_for_s() < self.link.config.offboard_warmup_s - 1e-9:
+                    return None
+            self._cmd = TickedCommand(self.link, protocol.MAV_CMD_DO_SET_MODE, self._params,
+                                      f"set mode {self.mode}")
+        result = self._cmd.poll()
+        if result is None:
+            return None
+        if self._mode_result is None:
+            self._mode_result = result
+            self._cmd = TickedCommand(self.link, protocol.MAV_CMD_COMPONENT_ARM_DISARM,
+                                      (1.0, 0.0), "arm")
+            self._cmd.poll()
+            return None
+        return self._mode_result, result

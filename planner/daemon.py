@@ -38,7 +38,8 @@ from planner.config import SwarmConfig
 from planner.estimation import DecentralizedEKF, RangeMeasurement
 from planner.gramian import inverse_noise_pairs, prior_info_z
 from planner.optimize import LocalPlanner, NeighbourInfo, PlanResult, Role
-from planner.peers.wire import Health, Kind, LeaderTwist, Mode, Plan, State, Status, WireError
+from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, Status, TickAck,
+                                WireError, is_fresh)
 from planner.ports import Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort, VehicleTelemetry
 from planner.spline import InputSpline
 
@@ -48,6 +49,11 @@ log = logging.getLogger(__name__)
 
 _MAX_STATUS_COUNTERS = 48
 _MAX_CATCHUP_STEPS = 20
+#: lockstep: wall time a tick waits for a neighbour's acknowledgement of the previous step
+#: (and the messages it names) before it goes on without them (counted)
+LOCKSTEP_PEER_TIMEOUT_S = 30.0
+#: lockstep: wall time a tick waits for the solve it submitted (the IPOPT cap bounds it)
+LOCKSTEP_SOLVE_TIMEOUT_S = 120.0
 
 
 @dataclass(frozen=True)
@@ -200,13 +206,19 @@ class Daemon:
     link, bus, ranges, clock : the ports (:mod:`planner.ports`).
     planner : optional pre-built :class:`LocalPlanner` (default: built from the config).
 
+    lockstep : the lockstep simulation mode (``cg-planner run --clock sim``; ``clock`` must
+        be a :class:`planner.ports.LockstepClock`): one tick per Clock step, the EKF in the
+        tick, each solve waited for (it takes no simulation time), neighbours' messages
+        used as of the previous step (:meth:`_sync_peers`), and a :class:`TickAck` after
+        every tick; see ``docs/daemon.md``.
+
     Use :meth:`run` (blocks until ``stop`` is set, then shuts down cleanly), or
     :meth:`start` / :meth:`tick` / :meth:`shutdown` to drive it step by step.
     """
 
     def __init__(self, vehicle_id: int, config: SwarmConfig, *, link: VehicleLinkPort,
                  bus: PeerBusPort, ranges: RangeSourcePort, clock: Clock,
-                 planner: LocalPlanner | None = None) -> None:
+                 planner: LocalPlanner | None = None, lockstep: bool = False) -> None:
         sw = config.swarm
         if vehicle_id not in sw.vehicle_ids:
             raise ValueError(f"vehicle id {vehicle_id} is not in swarm.vehicle_ids "
@@ -263,9 +275,26 @@ class Daemon:
         self._est: tuple[float, np.ndarray, np.ndarray] | None = None   # (t, x_hat, P)
         self._lock = threading.Lock()
         self._started = False
+        self.lockstep = bool(lockstep)
+        # lockstep: what the neighbours published, in arrival order, and their tick acks
+        self._peer_lock = threading.Lock()
+        self._peer_cond = threading.Condition(self._peer_lock)
+        self._peer_hist: dict[Kind, dict[int, collections.deque]] = {
+            Kind.STATE: {}, Kind.PLAN: {}, Kind.TWIST: {}}
+        self._peer_acks: dict[int, dict[int, TickAck]] = {}
+        self._fences: dict[int, TickAck] = {}      # per neighbour: its ack of the last step
+        self._fence_state_t = -1.0                 # what this daemon published (own fences)
+        self._fence_twist_t = -1.0
+        self._fence_plan_seq = 0
+        self._engagement_ok = False
         on_message = getattr(bus, "on_message", None)
         if callable(on_message):
             on_message(self._on_plan_received, kinds=[Kind.PLAN])
+            if self.lockstep:
+                on_message(self._on_peer_message,
+                           kinds=[Kind.STATE, Kind.PLAN, Kind.TWIST, Kind.TICK])
+        elif self.lockstep:
+            raise ValueError("lockstep needs a bus with on_message")
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, wait_ready_s: float = 0.0) -> None:
@@ -278,6 +307,9 @@ class Daemon:
 
     def run(self, stop: threading.Event) -> None:
         """Tick every Ts until ``stop`` is set, then :meth:`shutdown`."""
+        if self.lockstep:
+            self._run_lockstep(stop)
+            return
         self.start()
         ts = self.config.estimation.ts_s
         next_t = self.clock.now_s()
@@ -313,6 +345,163 @@ class Daemon:
                 ekf_thread.join(timeout=5.0)
             self.shutdown()
 
+    # ------------------------------------------------------------------ lockstep
+    def _run_lockstep(self, stop: threading.Event) -> None:
+        """One tick per Clock step, acknowledged: wait for the step's Clock message, for the
+        neighbours' acknowledgements of the previous step (and the messages they name), for
+        the vehicle link to have handled every packet sent before the step; commit the
+        clock to the step; tick; let the link send what the tick decided; publish TickAck.
+
+        Every input of a tick is then a function of simulation time only, which makes a
+        seeded lockstep run reproducible (``docs/sitl.md``)."""
+        self.start()
+        clock = self.clock
+        last: int | None = None
+        sync = getattr(self.link, "sync", None)
+        done = getattr(self.link, "tick_done", None)
+        try:
+            while not stop.is_set():
+                c = clock.next_step(last, stop)
+                if c is None:
+                    break
+                if last is not None and c.step > last + 1:
+                    self._counters["lockstep.steps_skipped"] += c.step - last - 1
+                self._sync_peers(c.step, stop)
+                if stop.is_set():
+                    break
+                if callable(sync):
+                    sync()
+                clock.commit(c.t_s)
+                cpu_begin = time.thread_time()
+                try:
+                    self.tick()
+                except Exception:  # the loop must survive a bug in one step; counted
+                    log.exception("daemon tick failed")
+                    self.count("tick.errors")
+                if callable(done):
+                    try:
+                        done()
+                    except Exception:
+                        log.exception("link tick_done failed")
+                        self.count("link.tick_errors")
+                self._counters["tick.count"] += 1
+                self.loop_cpu_s += time.thread_time() - cpu_begin
+                self._publish(self.bus.publish_tick, TickAck(
+                    self.vehicle_id, c.step, max(c.t_s, 0.0), self._fence_state_t,
+                    self._fence_twist_t, self._fence_plan_seq))
+                last = c.step
+        finally:
+            stop.set()
+            self.shutdown()
+
+    def _on_peer_message(self, msg) -> None:
+        """Lockstep: keep what the neighbours publish (Zenoh thread)."""
+        vid = msg.vehicle_id
+        if vid == self.vehicle_id or vid not in self.config.swarm.vehicle_ids:
+            return
+        with self._peer_lock:
+            if isinstance(msg, TickAck):
+                acks = self._peer_acks.setdefault(vid, {})
+                acks[msg.step] = msg
+                for k in [k for k in acks if k < msg.step - 8]:
+                    del acks[k]
+            else:
+                self._peer_hist[msg.kind].setdefault(
+                    vid, collections.deque(maxlen=64)).append(msg)
+            self._peer_cond.notify_all()
+
+    def _have_fenced(self, vid: int, ack: TickAck) -> bool:
+        """Every message ``ack`` names has arrived from ``vid`` (caller holds the lock)."""
+        h = self._peer_hist
+        if ack.state_t_s >= 0 and not any(m.t_s >= ack.state_t_s
+                                           for m in h[Kind.STATE].get(vid, ())):
+            return False
+        if ack.twist_t_s >= 0 and not any(m.t_s >= ack.twist_t_s
+                                           for m in h[Kind.TWIST].get(vid, ())):
+            return False
+        if ack.plan_seq > 0 and not any(m.seq >= ack.plan_seq for m in h[Kind.PLAN].get(vid, ())):
+            return False
+        return True
+
+    def _sync_peers(self, step: int, stop: threading.Event) -> None:
+        """Lockstep: before the tick of ``step``, wait for every neighbour's TickAck of
+        ``step - 1`` and the messages it names; the tick then uses exactly those (nothing a
+        faster neighbour has published since: :meth:`_peer_latest`)."""
+        if step == 0:
+            return
+        peers = [v for v in self.config.swarm.vehicle_ids if v != self.vehicle_id]
+
+        def missing(alive) -> list[int]:   # caller holds the lock
+            out = []
+            for v in peers:
+                ack = self._peer_acks.get(v, {}).get(step - 1)
+                if ack is None:
+                    if v in alive or self._peer_acks.get(v):
+                        out.append(v)
+                elif not self._have_fenced(v, ack):
+                    out.append(v)
+            return out
+        deadline = time.monotonic() + LOCKSTEP_PEER_TIMEOUT_S
+        with self._peer_cond:
+            while not stop.is_set():
+                alive = self.bus.alive() if hasattr(self.bus, "alive") else frozenset(peers)
+                late = missing(alive)
+                if not late:
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self._counters["lockstep.peer_timeout"] += 1
+                    log.warning("lockstep step %d: no acknowledgement of step %d (or its "
+                                "messages) from %s after %.0f s; going on without", step,
+                                step - 1, late, LOCKSTEP_PEER_TIMEOUT_S)
+                    break
+                self._peer_cond.wait(min(left, 0.05))
+            for v in peers:
+                acks = self._peer_acks.get(v, {})
+                older = [k for k in acks if k <= step - 1]
+                if older:
+                    self._fences[v] = acks[max(older)]
+
+    @staticmethod
+    def _order(m) -> float:
+        return float(m.seq) if isinstance(m, Plan) else m.t_s
+
+    def _fenced_latest(self, kind: Kind, vid: int):
+        """Lockstep: neighbour ``vid``'s newest message of ``kind`` that its fence admits
+        (caller holds the lock); None if none or no fence yet."""
+        fence = self._fences.get(vid)
+        if fence is None:
+            return None
+        limit = {Kind.PLAN: float(fence.plan_seq), Kind.STATE: fence.state_t_s,
+                 Kind.TWIST: fence.twist_t_s}[kind]
+        best = None
+        for m in self._peer_hist[kind].get(vid, ()):
+            o = self._order(m)
+            if o <= limit and (best is None or o > self._order(best)):
+                best = m
+        return best
+
+    def _peer_latest(self, kind: Kind, now: float, max_age_s: float,
+                     max_lead_s: float | None = None) -> dict:
+        """Neighbours' latest fresh message of ``kind`` (the bus's, or in lockstep the
+        newest one each neighbour's fence admits)."""
+        if not self.lockstep:
+            return self.bus.latest_fresh(kind, now, max_age_s, max_lead_s)
+        out = {}
+        with self._peer_lock:
+            for vid in list(self._peer_hist[kind]):
+                m = self._fenced_latest(kind, vid)
+                if m is not None and is_fresh(m, now, max_age_s, max_lead_s):
+                    out[vid] = m
+        return out
+
+    def _latest_twist(self):
+        """The leader's twist (in lockstep: the newest its fence admits)."""
+        if not self.lockstep:
+            return self.bus.latest_twist()
+        with self._peer_lock:
+            return self._fenced_latest(Kind.TWIST, self.config.swarm.leader_id)
+
     def _estimation_loop(self, stop: threading.Event) -> None:
         """Followers: the EKF at Ts on its own thread, so that a slow step (the EKF's batch
         re-solves take up to ~0.3 s) never delays the setpoint updates of the main loop."""
@@ -343,7 +532,11 @@ class Daemon:
         now = self.clock.now_s()
         try:
             self.link.update_setpoint((0.0, 0.0, 0.0), 0.0, now)
-            time.sleep(0.15)   # a few zero setpoints reach the vehicle before the stream stops
+            final = getattr(self.link, "tick_done", None) if self.lockstep else None
+            if callable(final):
+                final(final=True)   # tick-driven stream: the zero setpoint goes out now
+            else:
+                time.sleep(0.15)   # a few zero setpoints reach the vehicle before the stream stops
         except Exception:
             log.exception("zero setpoint at shutdown failed")
         try:
@@ -400,13 +593,17 @@ class Daemon:
             self._stream_started = True
             log.info("vehicle link alive: setpoint stream started")
         if tel.link_alive and self.config.safety.auto_engage and not (self._engaged or self._engaging):
-            self._engage()
+            if self.lockstep:
+                self._engage_tick()
+            else:
+                self._engage()
         # estimation (followers) / leader twist
         if self.is_leader:
             t_tw = max(self._last_twist_t + 1e-6, min(t_sample, now))
             self._last_twist_t = t_tw
-            self._publish(self.bus.publish_twist, LeaderTwist(
-                self.vehicle_id, t_tw, tuple(float(v) for v in u_own[:3]), float(u_own[3])))
+            if self._publish(self.bus.publish_twist, LeaderTwist(
+                    self.vehicle_id, t_tw, tuple(float(v) for v in u_own[:3]), float(u_own[3]))):
+                self._fence_twist_t = t_tw
             self._drain_ranges_leader(now)
         elif not self._ekf_threaded:
             self._estimate(now, u_own)
@@ -436,7 +633,7 @@ class Daemon:
         return self._last_cmd.copy()   # best knowledge: what we command
 
     def _record_twist(self) -> None:
-        tw = self.bus.latest_twist()
+        tw = self._latest_twist()
         if tw is not None and (not self._twist_hist or tw.t_s > self._twist_hist[-1][0]):
             self._twist_hist.append((tw.t_s, np.array([*tw.v_body_flu_m_s, tw.yaw_rate_rad_s],
                                                       dtype=float)))
@@ -507,7 +704,8 @@ class Daemon:
             self._update_ranges(ekf, now)
         x_hat, P = ekf.x_hat_i, _sym(ekf.P_i)
         self._est = (ekf.t_s, x_hat, P)      # one atomic assignment: what the loop reads
-        self._publish(self.bus.publish_state, State(self.vehicle_id, ekf.t_s, x_hat, P))
+        if self._publish(self.bus.publish_state, State(self.vehicle_id, ekf.t_s, x_hat, P)):
+            self._fence_state_t = ekf.t_s
 
     def _update_ranges(self, ekf: DecentralizedEKF, now: float) -> None:
         tol = self._est_cfg.tolerance_s
@@ -522,6 +720,7 @@ class Daemon:
         self._range_buf = keep[-1000:]
         if not use:
             return
+        use.sort(key=lambda r: (r.t_s, r.measurer_id, r.peer_id))   # arrival order is not ours
         meas = []
         states = {j: self._state_near(j, ekf.t_s) for j in self._state_hist}
         for r in use:
@@ -547,7 +746,7 @@ class Daemon:
         """Keep the last few states of each neighbour, so that a range update uses the
         neighbour estimate of its own step (not one that is ahead of the filter)."""
         age = self.config.estimation.neighbour_state_max_age_s + self.config.estimation.lag
-        for j, st in self.bus.latest_fresh(Kind.STATE, now, age + 1.0).items():
+        for j, st in self._peer_latest(Kind.STATE, now, age + 1.0).items():
             h = self._state_hist.setdefault(j, collections.deque(maxlen=16))
             if not h or st.t_s > h[-1].t_s:
                 h.append(st)
@@ -567,7 +766,7 @@ class Daemon:
     # -- neighbours
     def _fresh_states(self, now: float) -> dict[int, State]:
         age = self.config.safety.neighbour_timeout_s
-        return {j: s for j, s in self.bus.latest_fresh(Kind.STATE, now, age).items()
+        return {j: s for j, s in self._peer_latest(Kind.STATE, now, age).items()
                 if j in self.config.swarm.vehicle_ids and j != self.config.swarm.leader_id}
 
     def _own_position(self) -> np.ndarray:
@@ -582,7 +781,7 @@ class Daemon:
         me = self._own_position()
         out = set()
         if not self.is_leader:
-            tw = self.bus.latest_twist()
+            tw = self._latest_twist()
             age = self.config.safety.neighbour_timeout_s
             if tw is not None and now - age <= tw.t_s <= now + age and np.linalg.norm(me) <= d_up:
                 out.add(self.config.swarm.leader_id)
@@ -612,7 +811,7 @@ class Daemon:
         if horizon is None:
             return
         sw, sf, pc = self.config.swarm, self.config.safety, self.config.planner
-        plans = self.bus.latest_fresh(Kind.PLAN, now, sf.neighbour_plan_max_age_s,
+        plans = self._peer_latest(Kind.PLAN, now, sf.neighbour_plan_max_age_s,
                                       max_lead_s=pc.replan_period_s)
         positions = {self.vehicle_id: self._own_position()}
         positions.update({j: st.x_hat[:3] for j, st in states.items()})
@@ -675,6 +874,13 @@ class Daemon:
         if self.worker.submit(job):
             self._counters["solve.submitted"] += 1
             self._next_replan_s = now + pc.replan_period_s
+            if self.lockstep:
+                # the solve takes no simulation time: the tick waits for it (docs/daemon.md)
+                if not self.worker.wait_idle(LOCKSTEP_SOLVE_TIMEOUT_S):
+                    self._counters["solve.lockstep_timeout"] += 1
+                    log.error("lockstep: solve not done after %.0f s of wall time",
+                              LOCKSTEP_SOLVE_TIMEOUT_S)
+                self._collect_solve(now)
 
     def _collect_solve(self, now: float) -> None:
         got = self.worker.take()
@@ -708,7 +914,8 @@ class Daemon:
         except WireError as exc:
             self._counters[f"plan.not_published.{exc.reason.value}"] += 1
             return
-        self._publish(self.bus.publish_plan, msg)
+        if self._publish(self.bus.publish_plan, msg):
+            self._fence_plan_seq = msg.seq
         self.plan_publications.append((self._plan_seq, self.clock.now_s()))
         del self.plan_publications[:-1000]
 
@@ -776,6 +983,17 @@ class Daemon:
             self.link.update_setpoint(tuple(float(v) for v in u[:3]), float(u[3]), now)
         except ValueError:
             self._counters["command.rejected"] += 1
+
+    def _engage_tick(self) -> None:
+        """Lockstep: one step of the engagement (stream warm-up, OFFBOARD, arm), sent in
+        this tick (``link.engage_poll``; a blocking engage would hold the simulation up)."""
+        try:
+            if self.link.engage_poll():
+                self._engaged = True
+                log.info("engaged (lockstep)")
+        except Exception as exc:
+            log.error("engage failed: %s", exc)
+            self.count("engage.failed")
 
     def _engage(self) -> None:
         self._engaging = True
@@ -849,7 +1067,8 @@ class Daemon:
     def mode(self) -> Mode:
         return self._mode
 
-    def _publish(self, fn: Callable, msg) -> None:
+    def _publish(self, fn: Callable, msg) -> bool:
+        """Publish ``msg``; False (counted) if it was refused or failed."""
         try:
             fn(msg)
         except (ValueError, WireError) as exc:
@@ -858,6 +1077,9 @@ class Daemon:
         except Exception:
             self._counters[f"{msg.kind.value}.publish_errors"] += 1
             log.exception("publishing %s failed", msg.kind.value)
+        else:
+            return True
+        return False
 
 
 def _sym(P: np.ndarray) -> np.ndarray:

@@ -21,13 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from flight.link import FlightError, LinkConfig, SetpointStreamer, StreamerConfig, VehicleLink
+from flight import protocol
 from flight.cli import positive_float
+from flight.link import (CommandError, FlightError, LinkConfig, ReceiveMonitor, SetpointStreamer,
+                         StreamerConfig, TickedCommand, TickedOffboardEngagement, VehicleLink)
 from planner.config import SwarmConfig, load_swarm_config
 from planner.daemon import Daemon
 from planner.peers import Kind, PeerBus, zenoh_config
 from planner.peers.wire import Health
-from planner.ports import BusClock, VehicleTelemetry, WallClock
+from planner.ports import LockstepClock, VehicleTelemetry, WallClock
 
 __all__ = ["FlightLinkAdapter", "register", "cmd_run", "cmd_status", "status_table"]
 
@@ -35,18 +37,42 @@ log = logging.getLogger(__name__)
 
 
 class FlightLinkAdapter:
-    """:class:`planner.ports.VehicleLinkPort` over ``flight.link`` (VehicleLink + streamer)."""
+    """:class:`planner.ports.VehicleLinkPort` over ``flight.link`` (VehicleLink + streamer).
 
-    def __init__(self, link: VehicleLink, streamer: SetpointStreamer) -> None:
+    ``lockstep``: the streamer must be tick-driven; every MAVLink message the daemon sends
+    goes out inside a tick (setpoints: :meth:`tick_done` pumps the stream; the telemetry
+    requests and the engagement are :class:`flight.link.TickedCommand` sequences), and
+    :meth:`sync` waits until every packet the vehicle sent has been handled.
+    """
+
+    #: lockstep: wall time :meth:`sync` waits for the receive thread
+    SYNC_TIMEOUT_S = 5.0
+
+    def __init__(self, link: VehicleLink, streamer: SetpointStreamer, lockstep: bool = False) -> None:
         self.link = link
         self.streamer = streamer
+        self.lockstep = bool(lockstep)
+        if self.lockstep and not streamer.config.tick_driven:
+            raise ValueError("lockstep needs a tick-driven setpoint streamer")
         self._requested = False
+        self._requests: list[TickedCommand] = []
+        self._engagement: TickedOffboardEngagement | None = None
+        self._rx = ReceiveMonitor(link) if self.lockstep and link.connected else None
+        self.sync_timeouts = 0
 
     def telemetry(self) -> VehicleTelemetry:
         snap = self.link.telemetry()
         if snap.link_alive and not self._requested:
             self._requested = True
-            threading.Thread(target=self._request, name="cg-telemetry-request", daemon=True).start()
+            if self.lockstep:
+                self._requests = [
+                    TickedCommand(self.link, protocol.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                  (float(msg_id), 1e6 / rate),
+                                  f"set interval of message {msg_id} to {rate:g} Hz")
+                    for msg_id, rate in self.link.config.telemetry_rates_hz]
+            else:
+                threading.Thread(target=self._request, name="cg-telemetry-request",
+                                 daemon=True).start()
         vel, yaw = snap.vel_body_flu_m_s, snap.yaw_rate_flu_rad_s
         return VehicleTelemetry(
             link_alive=snap.link_alive, vel_body_flu_m_s=vel.value,
@@ -70,6 +96,43 @@ class FlightLinkAdapter:
 
     def engage(self) -> None:
         self.link.engage_offboard(self.streamer)
+
+    # -- lockstep
+    def engage_poll(self) -> bool:
+        """One tick of the engagement; True once in OFFBOARD and armed.  A failure raises
+        (the next call starts over)."""
+        if self._engagement is None:
+            self._engagement = TickedOffboardEngagement(self.link, self.streamer)
+        try:
+            done = self._engagement.poll()
+        except Exception:
+            self._engagement = None
+            raise
+        if done is None:
+            return False
+        self._engagement = None
+        return True
+
+    def sync(self) -> None:
+        """Wait until the receive thread has handled every packet that has arrived."""
+        if self._rx is not None and not self._rx.drained(self.SYNC_TIMEOUT_S):
+            self.sync_timeouts += 1
+            log.warning("lockstep: MAVLink receive thread not idle after %.1f s",
+                        self.SYNC_TIMEOUT_S)
+
+    def tick_done(self, final: bool = False) -> None:
+        """End of a tick: advance the telemetry requests, send the setpoint due (``final``:
+        the last one, now)."""
+        if self._requests and not final:
+            try:
+                if self._requests[0].poll() is not None:
+                    self._requests.pop(0)
+            except CommandError as exc:
+                log.warning("%s", exc)
+                self._requests.pop(0)
+        if final:
+            self.streamer._last_pump_s = None
+        self.streamer.pump()
 
 
 def _zenoh(args) -> object:
@@ -97,7 +160,8 @@ def cmd_run(args) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     bus.open(zcfg)
     try:
-        clock = BusClock(bus) if args.clock == "sim" else WallClock()
+        lockstep = args.clock == "sim"
+        clock = LockstepClock(bus) if lockstep else WallClock()
         link = VehicleLink(link_cfg, clock=clock.now_s)
         try:
             link.connect()
@@ -105,9 +169,10 @@ def cmd_run(args) -> int:
             print(f"cg-planner: error: vehicle link {link_cfg.connection}: {exc}", file=sys.stderr)
             return 1
         try:
-            streamer = SetpointStreamer(link, StreamerConfig(rate_hz=cfg.daemon.setpoint_rate_hz))
-            daemon = Daemon(vid, cfg, link=FlightLinkAdapter(link, streamer), bus=bus, ranges=bus,
-                            clock=clock)
+            streamer = SetpointStreamer(link, StreamerConfig(rate_hz=cfg.daemon.setpoint_rate_hz,
+                                                             tick_driven=lockstep))
+            daemon = Daemon(vid, cfg, link=FlightLinkAdapter(link, streamer, lockstep=lockstep),
+                            bus=bus, ranges=bus, clock=clock, lockstep=lockstep)
             log.info("daemon %d of swarm %s: mavlink %s", vid, args.swarm, link_cfg.connection)
             cpu0 = time.process_time()
             wall0 = time.monotonic()
@@ -223,7 +288,9 @@ def register(subparsers) -> None:
                    "vehicles.<id>.mavlink, else PX4 SITL udpin:127.0.0.1:14540+id-1)")
     p.add_argument("--sysid", type=int, help="vehicle MAVLink system id (default: --id)")
     p.add_argument("--clock", choices=("wall", "sim"), default="wall",
-                   help="wall: time.time(); sim: follow cg/<swarm>/clock (lockstep runs)")
+                   help="wall: time.time(); sim: lockstep with cg/<swarm>/clock: one tick per "
+                        "step, acknowledged on cg/<swarm>/tick/<id>, solves and setpoints on "
+                        "simulation time")
     p.add_argument("--stats-out", help="write counters, plan publication/use times and CPU "
                    "time as JSON at exit (benchmarks)")
     p.add_argument("--log-level", default="INFO")

@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Iterable, Mapping, Protocol, runtime_checkable
 
-__all__ = ["Clock", "WallClock", "ManualClock", "BusClock", "VehicleTelemetry",
+__all__ = ["Clock", "WallClock", "ManualClock", "BusClock", "LockstepClock", "VehicleTelemetry",
            "VehicleLinkPort", "PeerBusPort", "RangeSourcePort"]
 
 
@@ -100,6 +100,46 @@ class BusClock:
         while not stop.is_set():
             if self._bus.wait_until(lambda: self.now_s() >= t_s or stop.is_set(), 0.1):
                 break
+        return stop.is_set()
+
+
+class LockstepClock:
+    """Simulation time of a lockstep run, advanced by its owner one Clock step at a time.
+
+    ``now_s()`` is the time of the step the daemon has *committed* to (:meth:`commit`), not
+    of the newest Clock message: MAVLink packets the simulator sent before publishing step
+    k are stamped with step k - 1 even when the receive thread handles them after the
+    Clock message of step k arrived (the daemon drains its link before it commits).
+    Before the first commit ``now_s()`` is ``start_s`` (0).
+    """
+
+    def __init__(self, bus: ClockSource, start_s: float = 0.0) -> None:
+        self._bus = bus
+        self._t = float(start_s)
+        self._lock = threading.Lock()
+
+    def now_s(self) -> float:
+        with self._lock:
+            return self._t
+
+    def commit(self, t_s: float) -> None:
+        with self._lock:
+            self._t = max(self._t, float(t_s))
+
+    def next_step(self, after_step: int | None, stop: threading.Event):
+        """Block until a Clock message with a step after ``after_step`` (any, if None) has
+        arrived; return it, or None once ``stop`` is set."""
+        def ready():
+            c = self._bus.latest_clock()
+            return stop.is_set() or (c is not None and (after_step is None or c.step > after_step))
+        while not self._bus.wait_until(ready, 0.1):
+            pass
+        return None if stop.is_set() else self._bus.latest_clock()
+
+    def sleep_until(self, t_s: float, stop: threading.Event) -> bool:
+        """Wait until the committed time reaches ``t_s`` (the owner commits)."""
+        while not stop.is_set() and self.now_s() < t_s:
+            stop.wait(0.01)
         return stop.is_set()
 
 

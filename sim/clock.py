@@ -4,14 +4,11 @@ Two ways a run relates simulation time to the daemons (``docs/sitl.md``):
 
 * **lockstep** (daemons run ``cg-planner run --clock sim``): the simulator publishes
   :class:`planner.peers.Clock` ``(t, step)`` on ``cg/<swarm>/clock`` every
-  ``period_s`` of simulation time (:class:`ClockPublisher`); each daemon's
-  :class:`planner.ports.BusClock` follows it, so the daemons tick in simulation time and
-  the run may go faster (or slower) than real time.  The daemon does not acknowledge a
-  tick, so :class:`DaemonProgress` infers each daemon's progress from what it publishes
-  every tick anyway (a follower's State, stamped ``now - lag``; the leader's twist, stamped
-  with its telemetry time) and the simulator does not advance more than ``max_lead_s``
-  ahead of the slowest daemon.  That bounds the lead; it is not an exact barrier (see
-  ``docs/sitl.md`` for what an exact one needs from the daemon).
+  ``period_s`` of simulation time (:class:`ClockPublisher`); each daemon ticks once per
+  step (:class:`planner.ports.LockstepClock`) and acknowledges it on
+  ``cg/<swarm>/tick/<id>``; :class:`TickBarrier` holds the simulation at step k until
+  every daemon has acknowledged k (a true barrier), so the run may go faster (or slower)
+  than real time and is reproducible.
 * **real time** (daemons on their wall clock): :class:`Pacer` holds the simulation to
   ``speed`` x the wall clock.
 """
@@ -24,9 +21,9 @@ import threading
 import time
 from collections.abc import Iterable
 
-from planner.peers import Clock, Kind, LeaderTwist, State
+from planner.peers import Clock, Kind, TickAck
 
-__all__ = ["ClockPublisher", "Pacer", "DaemonProgress"]
+__all__ = ["ClockPublisher", "Pacer", "TickBarrier"]
 
 log = logging.getLogger(__name__)
 
@@ -87,68 +84,51 @@ class Pacer:
             self.max_late_s = max(self.max_late_s, -ahead)
 
 
-class DaemonProgress:
-    """How far each daemon has got in simulation time, from its own publications.
+class TickBarrier:
+    """The lockstep barrier: which daemons have acknowledged which clock step.
 
-    Register :meth:`on_message` with an observer bus (kinds STATE and TWIST).  A follower's
-    State is stamped with its EKF time, ``now - lag_s``; the leader's twist with the time of
-    the telemetry it came from (at most one telemetry period before ``now``): both are
-    published on every tick, so ``stamp + lag`` tells the daemon's clock (daemon time: what
-    the Clock messages carry).
+    Register :meth:`on_message` with an observer bus (kind TICK).  Every daemon, leader
+    included, publishes :class:`planner.peers.TickAck` ``(id, step)`` after its tick at
+    clock step ``step`` (``cg-planner run --clock sim``); the simulator advances past step
+    k only when :meth:`wait_all` says every daemon has acknowledged k.
     """
 
-    def __init__(self, vehicle_ids: Iterable[int], leader_id: int, lag_s: float) -> None:
+    kinds = (Kind.TICK,)
+
+    def __init__(self, vehicle_ids: Iterable[int]) -> None:
         self.vehicle_ids = tuple(vehicle_ids)
-        self.leader_id = int(leader_id)
-        self.lag_s = float(lag_s)
-        self._t: dict[int, float] = {}
+        self._step: dict[int, int] = {}
         self._cond = threading.Condition()
         self.stalls = 0
 
     def on_message(self, msg) -> None:
-        if isinstance(msg, State) and msg.vehicle_id != self.leader_id:
-            t = msg.t_s + self.lag_s
-        elif isinstance(msg, LeaderTwist) and msg.vehicle_id == self.leader_id:
-            t = msg.t_s + self.lag_s
-        else:
+        if not isinstance(msg, TickAck) or msg.vehicle_id not in self.vehicle_ids:
             return
         with self._cond:
-            if t > self._t.get(msg.vehicle_id, -math.inf):
-                self._t[msg.vehicle_id] = t
+            if msg.step > self._step.get(msg.vehicle_id, -1):
+                self._step[msg.vehicle_id] = msg.step
                 self._cond.notify_all()
 
-    kinds = (Kind.STATE, Kind.TWIST)
-
-    def times(self) -> dict[int, float]:
-        """Latest known simulation time of each daemon (absent: nothing heard yet)."""
+    def steps(self) -> dict[int, int]:
+        """Latest acknowledged step of each daemon (absent: none yet)."""
         with self._cond:
-            return dict(self._t)
+            return dict(self._step)
 
-    def _behind(self, t_s: float) -> list[int]:
-        out = []
-        for v in self.vehicle_ids:
-            if v == self.leader_id:
-                # the leader's twist is stamped with its telemetry time, which stops while
-                # the telemetry is stale (it stalls the gate for no fault of the daemon):
-                # the leader is not gated (docs/sitl.md)
-                continue
-            t = self._t.get(v, 0.0)   # a follower that has not published yet: at the start
-            if t < t_s - 1e-9:
-                out.append(v)
-        return out
+    def _behind(self, step: int) -> list[int]:
+        return [v for v in self.vehicle_ids if self._step.get(v, -1) < step]
 
-    def behind(self, t_s: float) -> list[int]:
-        """Daemons known not to have reached ``t_s`` yet."""
+    def behind(self, step: int) -> list[int]:
+        """Daemons that have not acknowledged ``step`` yet."""
         with self._cond:
-            return self._behind(t_s)
+            return self._behind(step)
 
-    def wait_until_at(self, t_s: float, timeout_s: float, alive=lambda: True) -> bool:
-        """Block until every daemon has reached ``t_s`` (True), or ``timeout_s`` of wall
-        time passed, or ``alive()`` turned false (False, counted in ``stalls``)."""
+    def wait_all(self, step: int, timeout_s: float, alive=lambda: True) -> bool:
+        """Block until every daemon has acknowledged ``step`` (True), or ``timeout_s`` of
+        wall time passed, or ``alive()`` turned false (False, counted in ``stalls``)."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
-                if not self._behind(t_s):
+                if not self._behind(step):
                     return True
                 left = deadline - time.monotonic()
                 if left <= 0 or not alive():

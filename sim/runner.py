@@ -17,11 +17,11 @@ hardware.  ``docs/sitl.md`` has the picture; the phases:
    lands every vehicle and waits for the auto-disarm;
 5. metrics (the experiment's table), plots, JSON.
 
-Lockstep (default): daemons run ``--clock sim``; the simulator keeps at most
-``max_lead_s`` ahead of the slowest follower (:class:`sim.clock.DaemonProgress`) and at
-most ``speed`` x real time (the daemons' solvers and setpoint streams run on wall time).
+Lockstep (default): daemons run ``--clock sim``; the simulator publishes clock step k,
+waits until every daemon has acknowledged it (:class:`sim.clock.TickBarrier`), then steps
+the physics to k + 1; the daemons' solvers, setpoint streams and OFFBOARD engagement run
+on simulation time, so a seeded run is reproducible (``docs/sitl.md``).
 Real time (``--realtime``): daemons on wall clocks, the simulation paced to the wall clock.
-Not bit-reproducible: see ``docs/sitl.md`` for what an exact lockstep needs.
 """
 
 from __future__ import annotations
@@ -44,13 +44,14 @@ import numpy as np
 
 from flight import frames
 from flight.cli import int_at_least, positive_float
-from flight.link import FlightError, LinkConfig, VehicleLink
+from flight import protocol
+from flight.link import FlightError, LinkConfig, ReceiveMonitor, TickedCommand, VehicleLink
 from flight.protocol import mavlink2
 from flight.tlog import TlogWriter
 from planner.model import leader_frame_state, rigidity_eigenvalue, rot_z, wrap_angle
 from planner.peers import Kind, PeerBus, Plan, State, Status, zenoh_config
 from sim.autopilot import AutopilotConfig, FlightMode, LandedState
-from sim.clock import ClockPublisher, DaemonProgress, Pacer
+from sim.clock import ClockPublisher, Pacer, TickBarrier
 from sim.experiment import P0_DIAG, initial_configurations, markdown_table, summarize
 from sim.radio import RadioDriver
 from sim.radio_model import RadioConfig, RangingRadioModel
@@ -64,6 +65,13 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 _GCS_SYSTEM_ID = 255
 _GCS_COMPONENT_ID = 190          # MAV_COMP_ID_MISSIONPLANNER
+
+
+#: IPOPT wall-time caps of the daemons (RunConfig.max_solve_s = None).  Real time: a solve
+#: must fit T_r.  Lockstep: a safety net only; IPOPT's iteration limit ends a solve first
+#: (a solve stopped by the wall clock would make the run depend on the machine's load).
+REALTIME_MAX_SOLVE_S = 2.0
+LOCKSTEP_MAX_SOLVE_S = 30.0
 
 
 class RunError(RuntimeError):
@@ -84,23 +92,31 @@ class RunConfig:
     configuration: int = 0           # initial configuration of sim.experiment
     takeoff_alt_m: float = 5.0       # hover height before the hand-over (the planner has no
                                      # altitude floor: it commands up to 0.8 m/s down)
-    max_lead_s: float = 0.125        # lockstep: simulator ahead of the slowest follower at most
-                                     # (2.5 ticks: a follower's EKF step can slip one tick on
-                                     # floating point; a tighter gate deadlocks)
-    speed: float = 1.0               # lockstep: and at most this x real time (the solvers
-                                     # run on wall time: a solve costs speed x its wall time)
+    speed: float | None = None       # lockstep: at most this x real time (None: as fast as
+                                     # the daemons acknowledge their ticks)
     clock_period_s: float = 0.05     # = the daemons' EKF period Ts
-    stall_timeout_s: float = 60.0    # lockstep: a daemon silent this long (wall) is an error
-    # (an EKF batch re-solve with wrong-basin restarts has taken > 10 s on a loaded machine)
+    stall_timeout_s: float = 60.0    # lockstep: a daemon that has not acknowledged a tick
+    # after this long (wall) is an error (a tick holds one solve, <= max_solve_s, and an EKF
+    # batch re-solve, which has taken > 10 s on a loaded machine)
     startup_timeout_s: float = 120.0  # wall time for every daemon to appear on Zenoh
     radio: RadioConfig = field(default_factory=RadioConfig)
     replan_period_s: float = 1.0
-    max_solve_s: float = 2.0          # IPOPT wall cap (the paper-rate 0.5 s times out on a
-                                     # loaded 2-core machine with 3 daemons and the simulator)
-    solve_deadline_s: float = 3.0    # sim time: a solve takes speed x its wall time
+    max_solve_s: float | None = None  # IPOPT wall cap; None: 2 s in real time (the paper-rate
+                                     # 0.5 s times out on a loaded 2-core machine with 3
+                                     # daemons and the simulator), LOCKSTEP_MAX_SOLVE_S in
+                                     # lockstep (a capped solve depends on the load)
+    solve_deadline_s: float = 3.0    # a result later than this is late (real time; in
+                                     # lockstep a solve takes no simulation time)
     plan_max_age_s: float = 5.0
     daemon_log_level: str = "WARNING"
     swarm: str | None = None         # default: sitl<pid>
+
+    @property
+    def solve_cap_s(self) -> float:
+        """The daemons' IPOPT wall-time cap (``planner.max_solve_s``)."""
+        if self.max_solve_s is not None:
+            return float(self.max_solve_s)
+        return REALTIME_MAX_SOLVE_S if self.realtime else LOCKSTEP_MAX_SOLVE_S
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_robots, int) or not 2 <= self.n_robots <= 8:
@@ -113,10 +129,13 @@ class RunConfig:
             raise ValueError(f"seed: need a non-negative integer, got {self.seed!r}")
         if not 0 <= self.configuration < 4:
             raise ValueError(f"configuration: need 0..3, got {self.configuration!r}")
-        for name in ("takeoff_alt_m", "max_lead_s", "speed", "clock_period_s", "stall_timeout_s",
-                     "startup_timeout_s", "replan_period_s", "max_solve_s", "solve_deadline_s", "plan_max_age_s"):
+        for name in ("takeoff_alt_m", "speed", "clock_period_s", "stall_timeout_s",
+                     "startup_timeout_s", "replan_period_s", "max_solve_s", "solve_deadline_s",
+                     "plan_max_age_s"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
+            if v is None and name in ("speed", "max_solve_s"):
+                continue
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: need a positive number, got {v!r}")
         if self.takeoff_alt_m < 1.5:
             raise ValueError("takeoff_alt_m: at least 1.5 m")
@@ -182,10 +201,13 @@ class MavlinkTap:
                     break
                 except OSError:
                     break
+                # the client's address is learnt even while closed, so that the autopilot's
+                # packets reach it from the first step after opening (not from its next
+                # heartbeat, a wall-time event: a lockstep run would depend on it)
+                self.peer[c] = addr
                 if not self.enabled[c]:
                     self.packets["dropped"] += 1
                     continue
-                self.peer[c] = addr
                 try:
                     self.ap_sock.sendto(data, self.ap_address)
                 except OSError:
@@ -275,7 +297,7 @@ def _swarm_toml(cfg: RunConfig, x0: dict[int, np.ndarray]) -> str:
              f"range_var_m2 = {cfg.radio.noise_variance_m2}", "",
              "[planner]", f'objective = "{cfg.metric}"', 'horizon_mode = "fixed_tf"',
              f"horizon_s = {cfg.duration_s}", f"replan_period_s = {cfg.replan_period_s}",
-             f"max_solve_s = {cfg.max_solve_s}", f"solve_deadline_s = {cfg.solve_deadline_s}",
+             f"max_solve_s = {cfg.solve_cap_s}", f"solve_deadline_s = {cfg.solve_deadline_s}",
              f"d_up_m = {cfg.radio.max_range_m}" if cfg.radio.max_range_m > 5.0 else "",
              f"seed = {cfg.seed}", "",
              "[safety]", "auto_engage = true", f"plan_max_age_s = {cfg.plan_max_age_s}", ""]
@@ -310,7 +332,7 @@ class SitlRun:
         self.offset_s = 0.0                   # daemon time = sim time + offset
         self.t_handover: float | None = None
         self.phase = "start"
-        self._mission_error: BaseException | None = None
+        self._gcs_monitors: list[ReceiveMonitor] = []
         self._last_progress = 0.0
         self._daemons_stopped = False
 
@@ -362,14 +384,28 @@ class SitlRun:
                 self.truth_t.append(fleet.world.time_s)
                 self.truth_q.append(fleet.world.poses())
 
-    def _step_until(self, cond, timeout_sim_s: float, pacer: Pacer | None, what: str) -> None:
+    def _step_until(self, cond, timeout_sim_s: float, pacer: Pacer | None, what: str,
+                    script=None) -> None:
+        """Step the physics 5 steps (10 ms) at a time until ``cond()``; between steps the
+        ground station's ``script`` (a generator: see :meth:`_gcs_script`) takes one step
+        after its links have handled every packet (so the run does not depend on thread
+        timing); its errors end the run."""
         t_end = self.fleet.world.time_s + timeout_sim_s
         k = 0
-        while not cond():
+        while True:
+            if script is not None:
+                for mon in self._gcs_monitors:
+                    mon.drained(5.0)
+                try:
+                    next(script)
+                except StopIteration:
+                    script = None
+                except (FlightError, ValueError) as exc:
+                    raise RunError(f"{what}: {exc}") from exc
+            if script is None and cond():
+                return
             if self.fleet.world.time_s > t_end:
                 raise RunError(f"{what}: not done after {timeout_sim_s:.0f} s of simulation")
-            if self._mission_error is not None:
-                raise RunError(f"{what}: {self._mission_error}")
             self._step(5)
             k += 1
             if pacer is not None:
@@ -378,41 +414,47 @@ class SitlRun:
                 self._check_daemons()
                 self._show(self.fleet.world.time_s)
 
-    def _gcs_thread(self, action: str) -> threading.Thread:
-        """Connect a ground-station link to every vehicle (through its tap) and take off or
-        land; errors end up in ``_mission_error``."""
+    def _gcs_script(self, action: str):
+        """The ground station, one step per call (a generator driven by :meth:`_step_until`
+        on simulation time): connect a link to every vehicle through its tap, wait for
+        their heartbeats and home altitude, then arm and take off, or land, each vehicle in
+        turn (:class:`flight.link.TickedCommand`: sent between physics steps, acknowledged
+        on simulation time)."""
         cfg = self.cfg
 
         def sim_clock() -> float:
             return self.fleet.world.time_s
 
-        def work():
-            try:
-                links = []
-                for tap in self.taps:
-                    link = VehicleLink(LinkConfig(
-                        connection=f"udpout:127.0.0.1:{tap.port('gcs')}",
-                        target_system=tap.vehicle_id, source_system=_GCS_SYSTEM_ID,
-                        source_component=_GCS_COMPONENT_ID, ack_timeout_s=2.0), clock=sim_clock)
-                    link.connect()
-                    links.append(link)
-                self.gcs = links
-                for link in links:
-                    link.wait_heartbeat(20.0)
-                t0 = sim_clock()
-                while sim_clock() < t0 + 0.6:       # GLOBAL_POSITION_INT (5 Hz) -> home AMSL
-                    time.sleep(0.01)
-                for k, link in enumerate(links):
-                    if action == "takeoff":
-                        link.arm()
-                        link.takeoff(cfg.takeoff_alt_m + self.q0[k, 2])
-                    else:
-                        link.land()
-            except BaseException as exc:  # noqa: BLE001 - reported by the stepping thread
-                self._mission_error = exc
-        th = threading.Thread(target=work, name=f"gcs-{action}", daemon=True)
-        th.start()
-        return th
+        links = []
+        for tap in self.taps:
+            link = VehicleLink(LinkConfig(
+                connection=f"udpout:127.0.0.1:{tap.port('gcs')}",
+                target_system=tap.vehicle_id, source_system=_GCS_SYSTEM_ID,
+                source_component=_GCS_COMPONENT_ID, ack_timeout_s=2.0), clock=sim_clock)
+            link.connect()
+            links.append(link)
+            self.gcs.append(link)
+            self._gcs_monitors.append(ReceiveMonitor(link))
+        t0 = sim_clock()
+        while not all(link.vehicle is not None and link.telemetry().link_alive for link in links):
+            if sim_clock() > t0 + 20.0:
+                raise FlightError("no heartbeat from the vehicles within 20 s of simulation")
+            yield
+        t0 = sim_clock()
+        while sim_clock() < t0 + 0.6:        # GLOBAL_POSITION_INT (5 Hz) -> home AMSL
+            yield
+        for k, link in enumerate(links):
+            if action == "takeoff":
+                commands = [(protocol.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0), "arm"),
+                            link.takeoff_command(cfg.takeoff_alt_m + self.q0[k, 2])]
+            else:
+                commands = [(protocol.MAV_CMD_DO_SET_MODE,
+                             protocol.mode_command_params(link.autopilot, "LAND"),
+                             "set mode LAND")]
+            for command, params, name in commands:
+                cmd = TickedCommand(link, command, params, name)
+                while cmd.poll() is None:
+                    yield
 
     def _close_gcs(self) -> None:
         for link in self.gcs:
@@ -421,6 +463,7 @@ class SitlRun:
             except Exception:  # noqa: BLE001
                 log.exception("closing a ground-station link")
         self.gcs = []
+        self._gcs_monitors = []
 
     # -------------------------------------------------------------- run
     def run(self) -> RunResult:
@@ -468,11 +511,10 @@ class SitlRun:
                     s.close()
         hub = f"tcp/127.0.0.1:{_free_tcp_port()}"
         self.bus = PeerBus(self.swarm, None, leader_id=1,
-                           kinds=[Kind.STATE, Kind.PLAN, Kind.STATUS, Kind.TWIST])
-        lag = cfg.clock_period_s
-        self.progress_gate = DaemonProgress(self.ids, 1, lag)
+                           kinds=[Kind.STATE, Kind.PLAN, Kind.STATUS, Kind.TWIST, Kind.TICK])
+        self.barrier = TickBarrier(self.ids)
         self.bus.on_message(self._on_message, kinds=[Kind.STATE, Kind.PLAN, Kind.STATUS])
-        self.bus.on_message(self.progress_gate.on_message, kinds=DaemonProgress.kinds)
+        self.bus.on_message(self.barrier.on_message, kinds=TickBarrier.kinds)
         self.bus.open(zenoh_config(listen=[hub]))
         env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
         for k, tap in enumerate(self.taps):
@@ -497,13 +539,12 @@ class SitlRun:
         self.phase = "takeoff"
         pacer = Pacer(1.0) if cfg.realtime else Pacer(8.0)
         pacer.reset(self.fleet.world.time_s)
-        th = self._gcs_thread("takeoff")
         aps = self.fleet.autopilots
 
         def airborne():
-            return (not th.is_alive() and all(ap.mode == FlightMode.HOLD and ap.landed_state ==
-                                              LandedState.IN_AIR for ap in aps))
-        self._step_until(airborne, 60.0, pacer, "take-off")
+            return all(ap.mode == FlightMode.HOLD and ap.landed_state == LandedState.IN_AIR
+                       for ap in aps)
+        self._step_until(airborne, 60.0, pacer, "take-off", self._gcs_script("takeoff"))
         self._close_gcs()
         for tap in self.taps:
             tap.enabled["gcs"] = False
@@ -544,26 +585,30 @@ class SitlRun:
         self.phase = "mission"
         fleet = self.fleet
         t_end = self.t_handover + cfg.duration_s
-        pacer = Pacer(1.0 if cfg.realtime else cfg.speed)
-        pacer.reset(fleet.world.time_s)
+        speed = 1.0 if cfg.realtime else cfg.speed
+        pacer = Pacer(speed) if speed is not None else None
+        if pacer is not None:
+            pacer.reset(fleet.world.time_s)
         steps_per_tick = max(1, round(cfg.clock_period_s / fleet.world.timestep_s))
         alive = lambda: all(d.proc.poll() is None for d in self.daemons)  # noqa: E731
         while fleet.world.time_s < t_end - 1e-9:
             t = fleet.world.time_s
             if self.clock.due(t):
-                if not cfg.realtime:
-                    td = t + self.offset_s - cfg.max_lead_s     # in daemon time
-                    if not self.progress_gate.wait_until_at(td, cfg.stall_timeout_s, alive):
-                        self._check_daemons()
-                        behind = self.progress_gate.behind(td)
-                        raise RunError(f"daemons {behind} made no progress for "
-                                       f"{cfg.stall_timeout_s:.0f} s of wall time at "
-                                       f"t = {t - self.t_handover:.2f} s")
-                self.clock.publish(t)
+                msg = self.clock.publish(t)
+                if not cfg.realtime and not self.barrier.wait_all(msg.step, cfg.stall_timeout_s,
+                                                                  alive):
+                    self._check_daemons()
+                    behind = self.barrier.behind(msg.step)
+                    tails = "\n".join(f"  last lines of {d.log_path}:\n{d.tail(6)}"
+                                      for d in self.daemons if d.vehicle_id in behind)
+                    raise RunError(f"daemons {behind} did not acknowledge clock step "
+                                   f"{msg.step} (t = {msg.t_s:.2f} s) within "
+                                   f"{cfg.stall_timeout_s:.0f} s of wall time\n{tails}")
             for _ in range(steps_per_tick):
                 self._step()
                 self.radio.sample(fleet.world.time_s, fleet.world.positions_enu_m())
-            pacer.wait(fleet.world.time_s)
+            if pacer is not None:
+                pacer.wait(fleet.world.time_s)
             if self.clock.step % 4 == 0:
                 self._check_daemons()
             self._show(fleet.world.time_s)
@@ -580,6 +625,11 @@ class SitlRun:
         pacer.reset(self.fleet.world.time_s)
         deadline = time.monotonic() + 15.0
         while any(d.proc.poll() is None for d in self.daemons) and time.monotonic() < deadline:
+            if not self.cfg.realtime:
+                # lockstep: the simulation waits for the shutdowns (a daemon's last zero
+                # setpoint goes out before it exits), so they happen at one simulated time
+                time.sleep(0.02)
+                continue
             if self.clock.due(self.fleet.world.time_s):
                 self.clock.publish(self.fleet.world.time_s)
             self._step(5)
@@ -597,10 +647,9 @@ class SitlRun:
         self.phase = "landing"
         pacer = Pacer(1.0) if self.cfg.realtime else Pacer(8.0)
         pacer.reset(self.fleet.world.time_s)
-        th = self._gcs_thread("land")
         aps = self.fleet.autopilots
-        self._step_until(lambda: not th.is_alive() and all(not ap.armed for ap in aps), 60.0,
-                         pacer, "landing")
+        self._step_until(lambda: all(not ap.armed for ap in aps), 60.0, pacer, "landing",
+                         self._gcs_script("land"))
         self._close_gcs()
 
     def _shutdown(self) -> None:
@@ -643,7 +692,7 @@ class SitlRun:
         grid = np.arange(th, th + cfg.duration_s + 1e-9, 0.1)
         series_lmax, series_rmse, est_xy = [], [], {v: [] for v in followers}
         si = 0
-        states.sort(key=lambda s: s[0])
+        states.sort(key=lambda s: (s[0], s[1]))   # arrival order is not the run's
         for t in grid:
             while si < len(states) and states[si][0] <= t + 1e-9:
                 latest[states[si][1]] = states[si]
@@ -703,10 +752,10 @@ class SitlRun:
             "initial_rmse": init_rmse, "min_height_m": float(qm[:, :, 2].min()),
             "n_plans": len(self.plans), "n_states": len(states),
             "ranges_published": self.radio.stats.total,
-            "clock_ticks": self.clock.step, "gate_stalls": self.progress_gate.stalls,
+            "clock_ticks": self.clock.step, "barrier_stalls": self.barrier.stalls,
             "daemon_exit_codes": getattr(self, "exit_codes", {}),
             "modes_at_mission_end": getattr(self, "modes_at_mission_end", {}),
-            "wall_s": wall_s, "sim_s": float(tt[-1]),
+            "wall_s": wall_s, "sim_s": float(tt[-1]), "t_handover_s": float(th),
             "mission_sim_s": cfg.duration_s,
         }
         summary = summarize([record], [cfg.metric])
@@ -752,7 +801,8 @@ class SitlRun:
         plt.close(fig)
         rec = out / "recording.npz"
         with self._lock:
-            st = list(self.states)
+            st = sorted(self.states, key=lambda s: (s[0], s[1]))
+            plans = sorted(self.plans, key=lambda p: (p["t_start_s"], p["vehicle_id"], p["seq"]))
         sp = {f"setpoints_{t.vehicle_id}": np.array(t.setpoints).reshape(-1, 5) for t in self.taps}
         np.savez_compressed(
             rec, truth_t=tt, truth_poses=tq, t_handover=th,
@@ -760,7 +810,7 @@ class SitlRun:
             state_x_hat=np.array([s[3] for s in st]).reshape(-1, 4),
             state_P=np.array([s[4] for s in st]).reshape(-1, 4, 4), **sp)
         files.append(str(rec))
-        (out / "plans.json").write_text(json.dumps(self.plans))
+        (out / "plans.json").write_text(json.dumps(plans))
         files.append(str(out / "plans.json"))
         files += [str(t.tlog.path) for t in self.taps]
         return files
@@ -813,9 +863,9 @@ def register(subparsers) -> None:
     p.add_argument("--realtime", action="store_true",
                    help="daemons on wall clocks, simulation paced to real time "
                         "(default: lockstep on the simulation clock)")
-    p.add_argument("--speed", type=positive_float, default=1.0,
-                   help="lockstep: at most this x real time (default 1; the daemons' solvers "
-                        "run on wall time)")
+    p.add_argument("--speed", type=positive_float, default=None,
+                   help="lockstep: at most this x real time (default: as fast as the daemons "
+                        "acknowledge their ticks)")
     p.add_argument("--json", metavar="FILE", help="write the record and summary as JSON")
     p.add_argument("--config", type=int, default=0, choices=range(4), dest="configuration",
                    help="initial configuration of the experiment (0..3, default 0)")

@@ -15,6 +15,7 @@ Schema (:mod:`planner.peers.wire`, pure, no zenoh)::
     Status(vehicle_id, t_s, mode: Mode, health: Health = NONE, last_solve_duration_s = 0.0,
            neighbour_ids = (), counters = {})
     Clock(t_s, step)
+    TickAck(vehicle_id, step, t_s, state_t_s=-1, twist_t_s=-1, plan_seq=0)   # lockstep barrier
     msg.encode() -> bytes;  Cls.decode(data, limits=DEFAULT_LIMITS) -> Cls
     decode(data, limits=DEFAULT_LIMITS) -> Message   # any kind
     msg.check_bounds(limits)                         # WireError(out_of_bounds)
@@ -39,9 +40,10 @@ Transport (:mod:`planner.peers.bus`)::
                   range_queue_size=4096, qos=DEFAULT_QOS, kinds=None)
     bus.open(config=None) -> bus; bus.close(); with PeerBus(...) as bus: ...
     bus.publish_plan / publish_state / publish_twist / publish_range / publish_status /
-        publish_clock(msg)            # ValueError if not ours, WireError if out of limits
+        publish_clock(msg) / publish_tick(msg)            # ValueError if not ours, WireError if out of limits
     bus.latest_plan(id) / latest_plans() / latest_state(id) / latest_states() /
-        latest_twist() / latest_statuses() / latest_clock() / drain_ranges(max_count=None)
+        latest_twist() / latest_statuses() / latest_clock() / latest_ticks() /
+        drain_ranges(max_count=None)
     bus.latest_fresh(kind, now_s, max_age_s, max_lead_s=None) -> dict[int, Message]
     bus.counters() -> dict[str, int]; bus.alive() -> frozenset[int]
     bus.on_message(cb, kinds=None); bus.on_presence(on_join=None, on_leave=None)
@@ -60,8 +62,8 @@ from planner.peers.config import ConfigError, validate_endpoint, zenoh_config
 from planner.peers.keys import SwarmKeys, validate_swarm_name
 from planner.peers.wire import (DEFAULT_LIMITS, MAX_PAYLOAD_BYTES, SCHEMA_VERSION, Clock, Health,
                                 Kind, LeaderTwist, Limits, Message, Mode, Plan, Range, Reason,
-                                State, Status, WireError, decode, is_fresh, message_time_s,
-                                plan_size_bytes)
+                                State, Status, TickAck, WireError, decode, is_fresh,
+                                message_time_s, plan_size_bytes)
 
 __all__ = [
     "DEFAULT_QOS", "LEADER_ID", "Inbox", "KindQoS", "PeerBus",
@@ -69,5 +71,5 @@ __all__ = [
     "SwarmKeys", "validate_swarm_name",
     "DEFAULT_LIMITS", "MAX_PAYLOAD_BYTES", "SCHEMA_VERSION", "Clock", "Health", "Kind",
     "LeaderTwist", "Limits", "Message", "Mode", "Plan", "Range", "Reason", "State", "Status",
-    "WireError", "decode", "is_fresh", "message_time_s", "plan_size_bytes",
+    "TickAck", "WireError", "decode", "is_fresh", "message_time_s", "plan_size_bytes",
 ]

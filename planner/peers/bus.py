@@ -26,7 +26,7 @@ from planner.peers.config import zenoh_config
 from planner.peers.keys import SwarmKeys
 from planner.peers.wire import (DEFAULT_LIMITS, MAX_PAYLOAD_BYTES, MAX_VEHICLE_ID, Clock, Kind,
                                 LeaderTwist, Limits, Message, Plan, Range, Reason, State, Status,
-                                WireError, decode, is_fresh)
+                                TickAck, WireError, decode, is_fresh)
 
 __all__ = ["LEADER_ID", "KindQoS", "DEFAULT_QOS", "Inbox", "PeerBus"]
 
@@ -56,6 +56,8 @@ DEFAULT_QOS: Mapping[Kind, KindQoS] = {
     Kind.RANGE: KindQoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA_HIGH, False),
     # Lockstep runs stall if a tick is lost: highest priority, no batching.
     Kind.CLOCK: KindQoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME, True),
+    # The daemons' per-tick acknowledgements close the lockstep barrier: same as the clock.
+    Kind.TICK: KindQoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME, True),
     # Monitoring only: may be dropped under load, never competes with the above.
     Kind.STATUS: KindQoS(zenoh.CongestionControl.DROP, zenoh.Priority.DATA_LOW, False),
 }
@@ -71,7 +73,7 @@ def _order_of(msg: Message) -> float:
     """What must strictly increase per (kind, sender) for a message to be new."""
     if isinstance(msg, Plan):
         return msg.seq
-    if isinstance(msg, Clock):
+    if isinstance(msg, (Clock, TickAck)):
         return msg.step
     return msg.t_s
 
@@ -489,6 +491,10 @@ class PeerBus:
         """Publish the simulation clock on ``cg/<swarm>/clock``."""
         self._publish(clock, None)
 
+    def publish_tick(self, tick: TickAck) -> None:
+        """Publish this vehicle's lockstep tick acknowledgement on ``cg/<swarm>/tick/<id>``."""
+        self._publish(tick, self._own(tick, "tick"))
+
     # ------------------------------------------------------------------ reading (delegates)
     def latest_plan(self, vehicle_id: int) -> Plan | None:
         return self.inbox.latest(Kind.PLAN, vehicle_id)  # type: ignore[return-value]
@@ -510,6 +516,9 @@ class PeerBus:
 
     def latest_clock(self) -> Clock | None:
         return self.inbox.latest(Kind.CLOCK, 0)  # type: ignore[return-value]
+
+    def latest_ticks(self) -> dict[int, TickAck]:
+        return self.inbox.latest_of(Kind.TICK)  # type: ignore[return-value]
 
     def latest_fresh(self, kind: Kind, now_s: float, max_age_s: float,
                      max_lead_s: float | None = None) -> dict[int, Message]:

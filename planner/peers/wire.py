@@ -16,6 +16,8 @@ Encoding (version 1, all little-endian, no padding)::
               last_solve_duration_s f64 | n_neighbours u8 | neighbours n*u16 |
               n_counters u8 | n_counters * (len u8 | name ascii | value u64)  <= 2893 B
     clock   : step u64 | t_s f64                                            20 B
+    tick    : vehicle_id u16 | step u64 | t_s f64 | state_t_s f64 |
+              twist_t_s f64 | plan_seq u64                                  46 B
 
 Every payload is at most :data:`MAX_PAYLOAD_BYTES`; fixed-layout kinds must have exactly
 their size (longer is ``trailing_bytes``, shorter ``truncated``).
@@ -47,7 +49,7 @@ __all__ = [
     "SCHEMA_VERSION", "MAGIC", "MAX_PAYLOAD_BYTES", "MAX_CONTROL_POINTS", "MAX_DEGREE",
     "MAX_VEHICLE_ID", "MAX_NEIGHBOURS", "MAX_COUNTERS", "MAX_COUNTER_NAME_LEN",
     "Kind", "Reason", "WireError", "Limits", "DEFAULT_LIMITS", "Mode", "Health",
-    "Plan", "State", "LeaderTwist", "Range", "Status", "Clock", "Message",
+    "Plan", "State", "LeaderTwist", "Range", "Status", "Clock", "TickAck", "Message",
     "decode", "peek_kind", "message_time_s", "is_fresh", "plan_size_bytes",
 ]
 
@@ -75,6 +77,7 @@ _TWIST = struct.Struct("<Hddddd")
 _RANGE = struct.Struct("<HHddd")
 _STATUS_HEAD = struct.Struct("<HBIddB")
 _CLOCK = struct.Struct("<Qd")
+_TICK = struct.Struct("<HQdddQ")
 _U8 = struct.Struct("<B")
 _U16 = struct.Struct("<H")
 _U64 = struct.Struct("<Q")
@@ -91,10 +94,11 @@ class Kind(str, enum.Enum):
     RANGE = "range"
     STATUS = "status"
     CLOCK = "clock"
+    TICK = "tick"
 
 
 _KIND_CODE = {Kind.PLAN: 1, Kind.STATE: 2, Kind.TWIST: 3, Kind.RANGE: 4, Kind.STATUS: 5,
-              Kind.CLOCK: 6}
+              Kind.CLOCK: 6, Kind.TICK: 7}
 _CODE_KIND = {v: k for k, v in _KIND_CODE.items()}
 
 
@@ -722,9 +726,58 @@ class Clock(_Message):
         return cls(t_s=t, step=step)
 
 
-Message = Union[Plan, State, LeaderTwist, Range, Status, Clock]
+@dataclass(frozen=True, eq=False)
+class TickAck(_Message):
+    """A daemon's acknowledgement of lockstep step ``step`` (clock time ``t_s``): its tick
+    at that step is done and everything it published in it is on the wire.
+
+    The fences name the newest State (``state_t_s``), leader twist (``twist_t_s``) and
+    Plan (``plan_seq``) the sender has published up to and including this tick, so a
+    receiver can wait for exactly those and ignore anything newer; a negative time or a
+    zero seq means "none yet".
+    """
+
+    kind: ClassVar[Kind] = Kind.TICK
+    vehicle_id: int
+    step: int
+    t_s: float
+    state_t_s: float = -1.0
+    twist_t_s: float = -1.0
+    plan_seq: int = 0
+
+    def __post_init__(self) -> None:
+        s = object.__setattr__
+        s(self, "vehicle_id", _as_id("vehicle_id", self.vehicle_id))
+        s(self, "step", _as_int("step", self.step, 0, _U64_MAX))
+        s(self, "t_s", _as_float("t_s", self.t_s))
+        s(self, "state_t_s", _as_float("state_t_s", self.state_t_s))
+        s(self, "twist_t_s", _as_float("twist_t_s", self.twist_t_s))
+        s(self, "plan_seq", _as_int("plan_seq", self.plan_seq, 0, _U64_MAX))
+
+    def check_bounds(self, limits: Limits = DEFAULT_LIMITS) -> None:
+        _check_time("t_s", self.t_s, limits)
+        for name in ("state_t_s", "twist_t_s"):
+            v = getattr(self, name)
+            if v >= 0.0:
+                _check_time(name, v, limits)
+            elif v != -1.0:
+                raise _fail(Reason.OUT_OF_BOUNDS, f"{name}={v}: a time >= 0, or -1 for none")
+
+    def encode(self) -> bytes:
+        return _header(Kind.TICK) + _TICK.pack(self.vehicle_id, self.step, self.t_s,
+                                               self.state_t_s, self.twist_t_s, self.plan_seq)
+
+    @classmethod
+    def _parse(cls, body: memoryview) -> "TickAck":
+        _exact(len(body), _TICK.size, "tick")
+        vid, step, t, ts, tw, seq = _TICK.unpack_from(body, 0)
+        return cls(vehicle_id=vid, step=step, t_s=t, state_t_s=ts, twist_t_s=tw, plan_seq=seq)
+
+
+Message = Union[Plan, State, LeaderTwist, Range, Status, Clock, TickAck]
 _CLASSES: dict[Kind, type] = {Kind.PLAN: Plan, Kind.STATE: State, Kind.TWIST: LeaderTwist,
-                              Kind.RANGE: Range, Kind.STATUS: Status, Kind.CLOCK: Clock}
+                              Kind.RANGE: Range, Kind.STATUS: Status, Kind.CLOCK: Clock,
+                              Kind.TICK: TickAck}
 
 
 def _exact(have: int, need: int, what: str) -> None:

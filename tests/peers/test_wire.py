@@ -420,3 +420,25 @@ def test_constructors_reject_python_values_that_do_not_fit_a_float64():
     with pytest.raises(WireError) as info:
         State(2, 1.0, ["a", 0, 0, 0], np.eye(4))
     assert info.value.reason is Reason.BAD_FIELD
+
+
+# ------------------------------------------------------------------ lockstep tick acks
+
+def test_tick_ack_round_trips_and_bad_ones_are_rejected():
+    from planner.peers import TickAck
+    ack = TickAck(3, 17, 0.850001, state_t_s=0.750001, twist_t_s=-1.0, plan_seq=4)
+    data = ack.encode()
+    assert len(data) == 46
+    assert decode(data) == ack and TickAck.decode(data) == ack and decode(data).encode() == data
+    assert TickAck(1, 0, 0.0) == decode(TickAck(1, 0, 0.0).encode())   # "none yet" fences
+    body = data[4:]
+    # every field is validated on receipt: id 0, negative clock time, NaN fence, a fence
+    # below -1 (only -1 means "none"), truncation and trailing bytes
+    assert reason_of(data[:4] + struct.pack("<H", 0) + body[2:]) is Reason.BAD_ID
+    assert reason_of(TickAck(3, 17, -1.0).encode()) is Reason.OUT_OF_BOUNDS
+    assert reason_of(data[:4] + body[:18] + NAN + body[26:]) is Reason.NON_FINITE
+    assert reason_of(TickAck(3, 17, 1.0, state_t_s=-0.5).encode()) is Reason.OUT_OF_BOUNDS
+    assert reason_of(data[:-1]) is Reason.TRUNCATED
+    assert reason_of(data + b"\0") is Reason.TRAILING_BYTES
+    with pytest.raises(WireError):
+        TickAck(3, -1, 1.0)

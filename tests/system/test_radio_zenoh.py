@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from planner.peers import Kind, PeerBus, zenoh_config
-from sim.clock import ClockPublisher, DaemonProgress
+from sim.clock import ClockPublisher, TickBarrier
 from sim.radio import RadioDriver
 from sim.radio_model import RadioConfig, RangingRadioModel
 
@@ -122,7 +122,7 @@ def test_radio_stamps_carry_the_time_offset_and_refuse_zero_variance(buses):
     assert sub.wait_until(lambda: len(sub.inbox.drain_ranges()) > 0, 5.0)
 
 
-def test_clock_ticks_reach_a_subscriber_and_daemon_progress_tracks_states(buses):
+def test_clock_ticks_reach_a_subscriber_and_the_tick_barrier_waits_for_every_daemon(buses):
     sub, pub = buses
     _wait_connected(sub, pub)
     seen = []
@@ -140,12 +140,16 @@ def test_clock_ticks_reach_a_subscriber_and_daemon_progress_tracks_states(buses)
     assert len(ticks) == clock.step - steps0 == 20
     assert np.allclose(np.diff([ts for _, ts in ticks]), 0.05, atol=0.0021)
 
-    from planner.peers import LeaderTwist, State
-    prog = DaemonProgress((1, 2, 3), leader_id=1, lag_s=0.05)
-    assert prog.behind(0.0) == [] and prog.behind(0.1) == [2, 3]
-    prog.on_message(State(2, 0.10, np.zeros(4), np.eye(4)))
-    prog.on_message(LeaderTwist(1, 5.0, (0.0, 0.0, 0.0), 0.0))   # the leader is not gated
-    assert prog.behind(0.15) == [3]
-    assert prog.wait_until_at(0.15, 0.05) is False and prog.stalls == 1
-    prog.on_message(State(3, 0.20, np.zeros(4), np.eye(4)))
-    assert prog.wait_until_at(0.15, 1.0) is True
+    from planner.peers import TickAck
+    barrier = TickBarrier((1, 2, 3))
+    assert barrier.behind(0) == [1, 2, 3]
+    barrier.on_message(TickAck(2, 0, 1e-6))
+    barrier.on_message(TickAck(1, 0, 1e-6))
+    barrier.on_message(TickAck(4, 5, 0.25))                # not one of the run's daemons
+    assert barrier.behind(0) == [3] and barrier.steps() == {1: 0, 2: 0}
+    assert barrier.wait_all(0, 0.05) is False and barrier.stalls == 1
+    assert barrier.wait_all(0, 5.0, alive=lambda: False) is False and barrier.stalls == 2
+    barrier.on_message(TickAck(3, 0, 1e-6))
+    assert barrier.wait_all(0, 1.0) is True
+    barrier.on_message(TickAck(3, 0, 1e-6))                # a replay changes nothing
+    assert barrier.behind(1) == [1, 2, 3]

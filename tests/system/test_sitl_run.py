@@ -5,13 +5,16 @@ and the clock on loopback Zenoh, three `cg-planner run` daemons as separate proc
   lands, and ends with a smaller estimation error and covariance than it started with;
   its .tlogs hold the whole flight (ground station and daemon traffic), its processes
   are all gone afterwards;
+* the same seeded run, run again, records exactly the same thing (truth, estimates,
+  setpoints, plans: bit for bit), which is what the lockstep barrier is for;
 * a daemon that dies mid-run ends the run with a clear error naming it, and no process
   of the run survives;
+* Ctrl-C stops every daemon and exits 130;
 * bad command-line input is one line on stderr and a non-zero exit, no traceback.
 
 The run is the issue's 15 s scenario (shorter missions do not move the vehicles enough for
-the range-only EKF to gain on its prior: measured 0.335 -> 0.352 RMSE after 10 s, 0.335 ->
-0.221 after 15 s, seed 0); ~40-50 s of wall time on the loaded 2-core build machine.
+the range-only EKF to gain on its prior); 30-75 s of wall time each on the loaded 2-core
+build machine.
 """
 
 from __future__ import annotations
@@ -49,16 +52,17 @@ def _pids_alive(pids) -> list[int]:
     return out
 
 
-# Known intermittent failure: the lockstep stall of docs/sitl.md ("daemons [k] made no
-# progress"; 1 of 2 `make demo` runs at the end of session 1) and, under heavy load, fewer
-# plans and no error reduction (1 of 4 full-suite runs).  Kept running, reported as XFAIL /
-# XPASS (issue 8).
-@pytest.mark.xfail(strict=False, reason="intermittent lockstep stall / load-dependent planning")
+@pytest.fixture(scope="module")
+def seeded_run(tmp_path_factory):
+    """The seeded 15 s lockstep run (shared by the tests that read it)."""
+    out = tmp_path_factory.mktemp("seeded_a")
+    run = SitlRun(RunConfig(n_robots=3, duration_s=15.0, seed=0, out_dir=str(out)))
+    return run, run.run(), out
+
+
 @pytest.mark.slow
-def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(tmp_path):
-    cfg = RunConfig(n_robots=3, duration_s=15.0, seed=0, out_dir=str(tmp_path))
-    run = SitlRun(cfg)
-    res = run.run()
+def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(seeded_run):
+    run, res, tmp_path = seeded_run
     r = res.record
     # the estimate improved: error and covariance
     assert res.final_rmse < res.initial_rmse, (res.initial_rmse, res.final_rmse)
@@ -66,6 +70,8 @@ def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(tmp_path
     # the daemons planned, flew and stopped cleanly; everything was recorded
     assert r["n_plans"] >= 3 and r["ranges_published"] > 300
     assert r["daemon_exit_codes"] == {1: 0, 2: 0, 3: 0}
+    assert r["barrier_stalls"] == 0
+    assert r["clock_ticks"] == 300                                # one per 50 ms of 15 s
     assert r["min_height_m"] > 0.2                                # no ground contact
     assert _pids_alive([d.proc.pid for d in run.daemons]) == []
     for name in ("trajectories.png", "lambda_max_P.png", "recording.npz", "plans.json",
@@ -83,6 +89,30 @@ def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(tmp_path
         assert types.get("ODOMETRY", 0) > 500 and types.get("COMMAND_ACK", 0) >= 3
         sp = np.load(tmp_path / "recording.npz")[f"setpoints_{vid}"]
         assert sp.shape[1] == 5 and np.all(np.abs(sp[:, 1:4]) <= 1.0 + 1e-6)
+        # the stream runs on simulation time: one setpoint per 50 ms tick during the mission
+        mission = sp[(sp[:, 0] > r["t_handover_s"] + 2.0) & (sp[:, 0] < r["t_handover_s"] + 14.0)]
+        assert np.allclose(np.diff(mission[:, 0]), 0.05, atol=0.0021), np.diff(mission[:, 0])
+
+
+#: what a run records that is not a function of simulation time: wall time and the solvers'
+#: wall-clock durations (Status), and the daemons' modes read from their last Status, a
+#: best-effort (DROP) monitoring message
+_WALL_KEYS = ("wall_s", "solve_time_median_s", "modes_at_mission_end")
+
+
+@pytest.mark.slow
+def test_a_seeded_lockstep_run_is_reproducible(seeded_run, tmp_path):
+    _, first, out_a = seeded_run
+    second = SitlRun(RunConfig(n_robots=3, duration_s=15.0, seed=0, out_dir=str(tmp_path))).run()
+    a, b = np.load(out_a / "recording.npz"), np.load(tmp_path / "recording.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for key in a.files:     # truth every 10 ms, every State, every setpoint: bit for bit
+        assert a[key].shape == b[key].shape and np.array_equal(a[key], b[key]), key
+    assert (out_a / "plans.json").read_text() == (tmp_path / "plans.json").read_text()
+    ra = {k: v for k, v in first.record.items() if k not in _WALL_KEYS}
+    rb = {k: v for k, v in second.record.items() if k not in _WALL_KEYS}
+    assert ra == rb
+    assert first.table == second.table
 
 
 @pytest.mark.slow
@@ -137,10 +167,6 @@ def _run_processes(swarm: str) -> list[int]:
     return _pids_alive(out)
 
 
-# Known intermittent failure (3 of 4 full-suite runs): the SIGINT sent to `cg-sim run`
-# sometimes never surfaces as KeyboardInterrupt (the run flies its whole mission and exits
-# 0), or a daemon stalls first.  Kept running, reported as XFAIL / XPASS (issue 8).
-@pytest.mark.xfail(strict=False, reason="SIGINT to the runner intermittently not delivered")
 @pytest.mark.slow
 def test_ctrl_c_stops_every_daemon_and_exits_130(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--duration", "60",
