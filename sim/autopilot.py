@@ -1027,7 +1027,12 @@ class Px4LikeAutopilot:
                        | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
                        | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
                        | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-                       | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+                       | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+                       # PX4 reports its GNSS and the pre-arm checks here too; MAVSDK's
+                       # health (is_global/local_position_ok, is_armable) reads these bits
+                       # and its examples wait for them.  Position is ground truth and no
+                       # pre-arm check can fail in the simulation: always present and healthy.
+                       | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
             mav.sys_status_send(sensors, sensors, sensors, 0, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
         elif msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             self._send_global_position(self._telemetry())
