@@ -875,6 +875,11 @@ def register(subparsers) -> None:
 
 
 def _main(args) -> int:
+    # Ctrl-C (SIGINT) stops the run and exits 130 even when this process inherited SIGINT
+    # ignored (a background job of a non-interactive shell, e.g. a test suite started with
+    # `make test &`): Python then installs no KeyboardInterrupt handler, and a run sent
+    # SIGINT flew its whole mission and exited 0 (the Ctrl-C test's intermittent failure)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     level = getattr(logging, str(args.log_level).upper(), None)
     if not isinstance(level, int):
         raise ValueError(f"--log-level: unknown level {args.log_level!r}")
