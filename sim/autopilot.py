@@ -716,7 +716,8 @@ class Px4LikeAutopilot:
                 self._arm()
             return mavlink.MAV_RESULT_ACCEPTED
         if msg.param1 == 0.0:
-            force = int(msg.param2) == ARM_FORCE_MAGIC
+            # unused params are NaN from MAVSDK (MAVLink allows NaN or 0): int(NaN) raises
+            force = math.isfinite(msg.param2) and int(msg.param2) == ARM_FORCE_MAGIC
             if self._armed and self._landed != LandedState.ON_GROUND and not force:
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
                 return mavlink.MAV_RESULT_DENIED
@@ -725,7 +726,8 @@ class Px4LikeAutopilot:
         return mavlink.MAV_RESULT_DENIED
 
     def _cmd_set_mode(self, msg) -> int:
-        if not (int(msg.param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+        if not (math.isfinite(msg.param1)
+                and int(msg.param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
             return mavlink.MAV_RESULT_UNSUPPORTED
         if not (math.isfinite(msg.param2) and math.isfinite(msg.param3)):
             return mavlink.MAV_RESULT_DENIED

@@ -292,6 +292,24 @@ def test_disarm_in_flight_is_denied_unless_forced(sitl):
     assert not ap.armed
 
 
+def test_unused_command_params_may_be_nan(sitl):
+    """MAVSDK sends NaN in the params a command does not use (MAVLink allows NaN or 0); an
+    int(NaN) in a handler used to raise out of step() and stop the vehicle."""
+    ls, ap = sitl
+    nan = math.nan
+    assert ls.until(lambda: "HEARTBEAT" in ls.client.last, 1.5)
+    arm = _command(ls, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, nan, nan, nan, nan, nan, nan)
+    assert arm.result == mavlink.MAV_RESULT_ACCEPTED and ap.armed
+    disarm = _command(ls, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, nan, nan, nan, nan, nan, nan)
+    assert disarm.result == mavlink.MAV_RESULT_ACCEPTED and not ap.armed
+    mode = _command(ls, mavlink.MAV_CMD_DO_SET_MODE, nan, 4, 3, nan, nan, nan, nan)
+    assert mode.result == mavlink.MAV_RESULT_UNSUPPORTED
+    hb = ls.client.last["HEARTBEAT"]
+    ls.run(1.1)                                   # still stepping and talking (1 Hz heartbeat)
+    assert ls.client.last["HEARTBEAT"] is not hb
+    assert ls.client.last["HEARTBEAT"].custom_mode == HOLD
+
+
 def test_takeoff_altitude_is_amsl_like_px4(sitl):
     ls, ap = sitl
     assert ls.until(lambda: "HEARTBEAT" in ls.client.last, 1.5)
