@@ -81,6 +81,8 @@ __all__ = [
     "batch_map",
     "ci_weight",
     "nees",
+    "range_curvature_moments",
+    "leader_orbit_moments",
     "DecentralizedEKF",
     "CentralizedEKF",
 ]
@@ -137,6 +139,20 @@ class EstimationConfig:
         estimate; keeps unobservable directions unobservable.
     fej_reset_m, fej_reset_rad : the linearization point moves to the estimate when they
         differ by more than these (any follower, position in m / yaw in rad).
+    batch_release_curvature : the history is dropped after the last of ``batch_times_s`` only
+        if the MAP covariance is "linear enough": the curvature ratio ``c`` of
+        :func:`range_curvature_moments` (squared second-order range error over the radial
+        variance) at most this for every follower; otherwise another batch solve is scheduled
+        ``batch_extension_period_s`` later, up to ``batch_max_history_s`` (between them the
+        filter uses first-estimate Jacobians along the last MAP trajectory).  ``None``: the
+        fixed schedule.
+    batch_max_history_s : the longest history kept for batch solves, s (from the start).
+    batch_extension_period_s : period of those extra solves, s.
+    curvature_correction : decentralized filter: :attr:`DecentralizedEKF.x_hat_i`,
+        :attr:`~DecentralizedEKF.P_i` and :meth:`~DecentralizedEKF.info_z` report the
+        second-order moments of the range-constrained posterior
+        (:func:`range_curvature_moments`) rather than the linearization point and its
+        covariance (``x``, ``P``, which the filter keeps).
     """
 
     ts_s: float = 0.05
@@ -158,6 +174,10 @@ class EstimationConfig:
     first_estimate_jacobians: bool = True
     fej_reset_m: float = 0.2
     fej_reset_rad: float = 0.1
+    batch_release_curvature: float | None = 1.0
+    batch_max_history_s: float = 60.0
+    batch_extension_period_s: float = 2.0
+    curvature_correction: bool = True
 
     def __post_init__(self) -> None:
         def _pos(name, v, allow_zero=False):
@@ -197,6 +217,10 @@ class EstimationConfig:
         if list(times) != sorted(set(times)):
             raise ValueError("EstimationConfig.batch_times_s: must be strictly increasing")
         _pos("fej_reset_m", self.fej_reset_m)
+        if self.batch_release_curvature is not None:
+            _pos("batch_release_curvature", self.batch_release_curvature)
+        _pos("batch_max_history_s", self.batch_max_history_s)
+        _pos("batch_extension_period_s", self.batch_extension_period_s)
         _pos("fej_reset_rad", self.fej_reset_rad)
         if self.neighbor_fusion not in ("ci", "consider"):
             raise ValueError("EstimationConfig.neighbor_fusion: 'ci' or 'consider'")
@@ -948,6 +972,72 @@ def ci_weight(P, H, R, n_golden: int = 20) -> float:
     return 0.5 * (lo + hi)
 
 
+def range_curvature_moments(x_i, P_i):
+    """Moments of a follower's range-constrained posterior, to second order (curvature).
+
+    A range to the leader (at the origin) constrains ``1p_i`` to a sphere of radius
+    ``d = |1p_i|``; when the ranges fix the radial coordinate much better than the tangent ones
+    (one range neighbour, little or no motion), the posterior lies on that sphere, not on its
+    tangent plane, which is all the linearized ``(x, P)`` can represent.  With ``t`` the tangent
+    error (covariance ``P_t = Pi P_pp Pi``, ``Pi = I - u u^T``, ``u = 1p_i / d``) a point of the
+    sphere is ``x + t - |t|^2 / (2 d) u + O(|t|^3)``, so its mean is shifted by
+    ``-tr(P_t) / (2 d) u`` and its radial variance grows by
+    ``Var(|t|^2 / (2 d)) = tr(P_t^2) / (2 d^2)`` (Gaussian ``t``; no cross terms, the odd
+    moments vanish).  The correction is weighted by
+    ``beta = clip(1 - (u^T P_pp u) / (tr(P_t) / 2), 0, 1)``: 0 for a round covariance (the
+    Gaussian prior P0: no sphere), 1 when the radial variance is negligible against the mean
+    tangent one.
+
+    Returns (x, P, c, beta): the corrected moments, ``c``, the squared curvature error over
+    the radial variance of the linearized P, ``((tr P_t / 2d)^2 + tr(P_t^2) / 2d^2) / u^T P_pp u``
+    (c >> 1: the linearized filter's radial confidence is not to be trusted), and ``beta``.
+    """
+    x = np.asarray(x_i, dtype=float)
+    P = np.asarray(P_i, dtype=float)
+    p = x[:3]
+    d = math.sqrt(float(p @ p))
+    if d < _MIN_RANGE_M:
+        return x.copy(), P.copy(), 0.0, 0.0
+    u = p / d
+    Pp = P[:3, :3]
+    Pu = Pp @ u
+    rad = float(u @ Pu)
+    Pt = Pp - np.outer(u, Pu) - np.outer(Pu, u) + rad * np.outer(u, u)
+    tr_t = float(np.trace(Pt))
+    shift = tr_t / (2.0 * d)
+    var = float(np.sum(Pt * Pt)) / (2.0 * d * d)
+    c = (shift * shift + var) / rad if rad > 0.0 else math.inf
+    beta = min(1.0, max(0.0, 1.0 - rad / (0.5 * tr_t))) if tr_t > 0.0 else 0.0
+    x_out, P_out = x.copy(), P.copy()
+    if beta > 0.0:
+        x_out[:3] -= beta * shift * u
+        P_out[:3, :3] += beta * var * np.outer(u, u)
+    return x_out, P_out, c, beta
+
+
+def leader_orbit_moments(x_i, P_i, weight: float = 1.0):
+    """Moments of a follower's posterior spread along the leader-frame rotation, to second order.
+
+    The rotation of the follower about the leader's z axis, ``G_a(x) = (R_z(a) 1p, 1psi + a)``,
+    leaves every leader range unchanged and commutes with eq. (2) when the leader does not
+    translate: it is unobservable then, and weakly observable when the leader moves slowly.
+    The posterior along it is an arc, ``G_a(x) = x + a g + (a^2 / 2) g2 + O(a^3)`` with
+    ``g = (-y, x, 0, 1)``, ``g2 = (-x, -y, 0, 0)``, not the tangent line the linearized P
+    describes.  With ``a ~ N(0, s2)``, ``s2 = 1 / (g^T P^-1 g)`` (the variance along ``g``
+    given the other directions), the mean shifts by ``(s2 / 2) g2`` and the covariance grows
+    by ``Var(a^2 / 2) g2 g2^T = (s2^2 / 2) g2 g2^T`` (odd moments vanish: no cross terms).
+    Negligible when the rotation is observed (``s2`` small).  ``weight`` (0..1) scales the
+    correction (the filter passes the ``beta`` of :func:`range_curvature_moments`: no arc
+    before the ranges have pinned the radial direction).  Returns (x, P).
+    """
+    x = np.asarray(x_i, dtype=float)
+    P = np.asarray(P_i, dtype=float)
+    g = np.array([-x[1], x[0], 0.0, 1.0])
+    s2 = 1.0 / float(g @ np.linalg.solve(P, g))
+    g2 = np.array([-x[0], -x[1], 0.0, 0.0])
+    return x + (0.5 * weight * s2) * g2, P + (0.5 * weight * s2 * s2) * np.outer(g2, g2)
+
+
 def nees(x_true, x_hat, P) -> float:
     """Normalized estimation error squared e^T P^-1 e, with e = x_true - x_hat (yaw wrapped)."""
     e = np.asarray(x_true, dtype=float).ravel() - np.asarray(x_hat, dtype=float).ravel()
@@ -1010,6 +1100,7 @@ class _FilterBase:
         self._x_lin: np.ndarray | None = None   # FEJ linearization point (after the batches)
         self.n_linearization_resets = 0
         self.n_batch_restarts = 0
+        self.n_batch_extensions = 0              # solves added beyond batch_times_s (curvature)
         self.batch_cost: float | None = None     # last batch solve: cost and its chi-square dof
         self.batch_dof: int | None = None
         self.batch_suspect = False               # last batch cost above chi2 99.9 %: wrong basin?
@@ -1090,9 +1181,34 @@ class _FilterBase:
             self.x, self.P, self._x0_map = x_end, P_end, x0_map
             self.n_batch_solves += 1
         if not self._pending_batches:
+            nxt = self._next_batch_time(elapsed)
+            if nxt is not None:
+                # keep the history; meanwhile first-estimate Jacobians along the MAP trajectory
+                self._pending_batches.append(nxt)
+                self.n_batch_extensions += 1
+                if self.config.first_estimate_jacobians:
+                    self._x_lin = self.x.copy()
+                return
             self._history = None
             if self.config.first_estimate_jacobians:
                 self._x_lin = self.x.copy()
+
+    def curvature_ratio(self) -> float:
+        """Largest curvature ratio ``c`` (:func:`range_curvature_moments`) over the followers."""
+        n_f = self.x.size // KAPPA
+        return max(range_curvature_moments(self.x[KAPPA * f:KAPPA * (f + 1)],
+                                           self.P[KAPPA * f:KAPPA * (f + 1), KAPPA * f:KAPPA * (f + 1)])[2]
+                   for f in range(n_f))
+
+    def _next_batch_time(self, elapsed: float) -> float | None:
+        """After the last scheduled solve: another one ``batch_extension_period_s`` later (up to
+        ``batch_max_history_s``) while the MAP covariance is still too curved to hand over to
+        the linearized filter (see ``EstimationConfig.batch_release_curvature``)."""
+        cfg = self.config
+        if cfg.batch_release_curvature is None or self.curvature_ratio() <= cfg.batch_release_curvature:
+            return None
+        nxt = min(elapsed + cfg.batch_extension_period_s, cfg.batch_max_history_s)
+        return nxt if nxt > elapsed + 0.5 * cfg.ts_s else None
 
     def _batch_starts(self) -> list[np.ndarray]:
         """Extra starting points of the batch solve (none by default)."""
@@ -1231,19 +1347,35 @@ class DecentralizedEKF(_FilterBase):
     # accessors the planner needs -------------------------------------------------------
     @property
     def x_hat_i(self) -> np.ndarray:
-        """Current estimate x_i = (1p_i [m], 1psi_i [rad]), (4,) (a copy)."""
-        return self.x.copy()
+        """Current estimate x_i = (1p_i [m], 1psi_i [rad]), (4,) (a copy): the posterior mean
+        with the curvature correction (``config.curvature_correction``), else ``x``."""
+        return self.moments()[0]
 
     @property
     def P_i(self) -> np.ndarray:
-        """Current covariance block P_i, (4, 4) (a copy)."""
-        return self.P.copy()
+        """Current covariance block P_i, (4, 4) (a copy), curvature-corrected like x_hat_i."""
+        return self.moments()[1]
+
+    def moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x_hat_i, P_i): the second-order moments of the posterior that the linearized (x, P)
+        approximates, :func:`leader_orbit_moments` then :func:`range_curvature_moments`
+        (``config.curvature_correction``), or copies of (x, P)."""
+        if not self.config.curvature_correction:
+            return self.x.copy(), self.P.copy()
+        # the arc of the rotation about the leader, then the sphere of the leader range (the
+        # first adds mostly radial variance, which lowers the second's weight beta)
+        beta = range_curvature_moments(self.x, self.P)[3]
+        if beta == 0.0:
+            return self.x.copy(), self.P.copy()
+        x, P = leader_orbit_moments(self.x, self.P, beta)
+        x, P, _, _ = range_curvature_moments(x, P)
+        return x, P
 
     def info_z(self) -> np.ndarray:
         """P~_i^-1 = T_i^T P_i^-1 T_i, the prior information of robot i in z coordinates (eq. 31
         with its transposition corrected; see :func:`planner.gramian.prior_info_z`)."""
         from planner.gramian import prior_info_z
-        return prior_info_z(self.P, float(self.x[3]))
+        return prior_info_z(self.P_i, float(self.x[3]))
 
     # filter steps ------------------------------------------------------------------------
     def predict(self, u_i, u_leader, dt_s: float | None = None) -> bool:

@@ -148,14 +148,14 @@ def run_decentralized(rng, q0, inputs, config: EstimationConfig, x0_hat=None,
 
     def record(k):
         for m, f in enumerate(filters):
-            xs[k, m], Ps[k, m] = f.x, f.P
-            nb[k, m] = nees(x_true[k, m], f.x, f.P)
+            xs[k, m], Ps[k, m] = f.moments()      # what the filter reports (x_hat_i, P_i)
+            nb[k, m] = nees(x_true[k, m], xs[k, m], Ps[k, m])
 
     record(0)
     for k in range(k_steps):
         for m, f in enumerate(filters):
             f.predict(inputs[k, m + 1], inputs[k, 0])
-        snap = [(f.x.copy(), f.P.copy()) for f in filters]
+        snap = [f.moments() for f in filters]
         pairs, d = measure_ranges(rng, q_all[k + 1], config.r_m2, d_up_sim_m)
         for m, f in enumerate(filters):
             me = m + 1
