@@ -66,7 +66,8 @@ from sim.vehicles import FleetConfig, SitlFleet
 TEST_BUDGET_S = 90.0            # wall clock for one flight; a hang fails here, not at pytest's 300 s
 WAIT_S = 10.0                   # wall clock for one state change (mode, landed state, ...)
 TAKEOFF_ALTITUDE_M = 2.5        # AutopilotConfig.takeoff_altitude_m (PX4's MIS_TAKEOFF_ALT)
-TAKEOFF_ALTITUDE_TOL_M = 0.2    # position loop still creeping up when HOLD is reported (~2.45 m)
+TAKEOFF_ALTITUDE_TOL_M = 0.2    # HOLD comes within 0.1 m of the target at < 0.2 m/s; the 5 Hz
+                                # GLOBAL_POSITION_INT lags <= 0.2 s x 0.2 m/s: < 0.14 m (measured 0.05)
 OFFBOARD_STREAM_S = 1.0         # AutopilotConfig.offboard_stream_required_s default
 SETTLE_S = 3.0                  # vehicle time after the step before the check
 WINDOW_S = 1.0                  # vehicle time over which every sample is checked
