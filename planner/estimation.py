@@ -1002,12 +1002,15 @@ def range_curvature_moments(x_i, P_i):
     Pp = P[:3, :3]
     Pu = Pp @ u
     rad = float(u @ Pu)
-    Pt = Pp - np.outer(u, Pu) - np.outer(Pu, u) + rad * np.outer(u, u)
-    tr_t = float(np.trace(Pt))
+    # tr(P_t) = tr(P_pp) - u^T P_pp u;  tr(P_t^2) = tr(P_pp^2) - 2 |P_pp u|^2 + (u^T P_pp u)^2
+    tr_t = float(np.trace(Pp)) - rad
+    tr_t2 = float(np.sum(Pp * Pp)) - 2.0 * float(Pu @ Pu) + rad * rad
     shift = tr_t / (2.0 * d)
-    var = float(np.sum(Pt * Pt)) / (2.0 * d * d)
+    var = tr_t2 / (2.0 * d * d)
     c = (shift * shift + var) / rad if rad > 0.0 else math.inf
     beta = min(1.0, max(0.0, 1.0 - rad / (0.5 * tr_t))) if tr_t > 0.0 else 0.0
+    if beta < 1e-9:              # round covariance (to roundoff): no sphere
+        beta = 0.0
     x_out, P_out = x.copy(), P.copy()
     if beta > 0.0:
         x_out[:3] -= beta * shift * u
@@ -1323,6 +1326,7 @@ class DecentralizedEKF(_FilterBase):
         P0 = config.p0() if P0 is None else np.asarray(P0, dtype=float).reshape(KAPPA, KAPPA)
         super().__init__(x0, P0, config, t0_s)
         self.robot = int(robot)
+        self._moments_cache = None
 
     def _batch_starts(self) -> list[np.ndarray]:
         """Extra starts of the batch solve: the prior mean with the yaw turned by +-pi/2 and pi
@@ -1362,14 +1366,17 @@ class DecentralizedEKF(_FilterBase):
         (``config.curvature_correction``), or copies of (x, P)."""
         if not self.config.curvature_correction:
             return self.x.copy(), self.P.copy()
-        # the arc of the rotation about the leader, then the sphere of the leader range (the
-        # first adds mostly radial variance, which lowers the second's weight beta)
-        beta = range_curvature_moments(self.x, self.P)[3]
-        if beta == 0.0:
-            return self.x.copy(), self.P.copy()
-        x, P = leader_orbit_moments(self.x, self.P, beta)
-        x, P, _, _ = range_curvature_moments(x, P)
-        return x, P
+        cache = self._moments_cache       # (x, P, x_hat, P_hat): x and P are replaced, not edited
+        if cache is None or cache[0] is not self.x or cache[1] is not self.P:
+            # the arc of the rotation about the leader, then the sphere of the leader range (the
+            # first adds mostly radial variance, which lowers the second's weight beta)
+            x, P = self.x, self.P
+            beta = range_curvature_moments(x, P)[3]
+            if beta > 0.0:
+                x, P = leader_orbit_moments(x, P, beta)
+                x, P, _, _ = range_curvature_moments(x, P)
+            cache = self._moments_cache = (self.x, self.P, x, P)
+        return cache[2].copy(), cache[3].copy()
 
     def info_z(self) -> np.ndarray:
         """P~_i^-1 = T_i^T P_i^-1 T_i, the prior information of robot i in z coordinates (eq. 31

@@ -20,7 +20,8 @@ from scipy.stats import chi2
 
 from planner.estimation import (CentralizedEKF, DecentralizedEKF, EstimationConfig,
                                 RangeMeasurement, UpdateStatus, ZohGroupStep, ci_weight,
-                                group_ranges, is_spd, iterated_update, joseph_update, nees)
+                                group_ranges, is_spd, iterated_update, joseph_update,
+                                leader_orbit_moments, nees, range_curvature_moments)
 from planner.estimation_bench import (main as bench_main, measure_ranges, random_formation,
                                       random_inputs, run_centralized, run_decentralized)
 from planner.model import leader_frame_state, leader_frame_step, propagate_global, rot_z
@@ -420,3 +421,161 @@ def test_benchmark_command_prints_json():
     out = json.loads(buf.getvalue())
     assert len(out["timing"]) == 6
     assert all(row["us_per_step"] > 0 for row in out["timing"])
+
+
+# ------------------------------------------------------------------ one range neighbour
+# A follower whose only range neighbour is the leader (the other follower silent or out of
+# range).  With the leader not translating, the rotation of the follower about the leader's
+# z axis leaves every range unchanged: the posterior is an arc of a circle on the range
+# sphere, which the linearized (x, P) represents by its tangent line (docs/estimation.md,
+# "One range neighbour").
+SINGLE_CONFIG = MC_CONFIG
+N_RUNS_SINGLE = 16
+TF_SINGLE_S = 15.0
+
+
+def _single_range_run(seed: int, cfg: EstimationConfig, tf_s: float, leader_hover: bool = True,
+                      hover_s: float = 0.0):
+    """NEES of the reported (x_hat_i, P_i) at every step, leader ranges d_12 and d_21 only."""
+    rng = np.random.default_rng(seed)
+    k_steps = int(round(tf_s / cfg.ts_s))
+    q0 = random_formation(rng, 2)
+    u = random_inputs(rng, 2, k_steps, cfg.ts_s)
+    if leader_hover:
+        u[:, 0] = 0.0
+    u[:int(round(hover_s / cfg.ts_s))] = 0.0
+    q = propagate_global(q0, u, cfg.ts_s)
+    x_true = leader_frame_state(q)[:, 0]
+    f = DecentralizedEKF(1, x_true[0] + rng.normal(size=KAPPA) * np.sqrt(cfg.p0_diag), config=cfg)
+    out = np.empty(k_steps + 1)
+    out[0] = nees(x_true[0], f.x_hat_i, f.P_i)
+    for k in range(k_steps):
+        f.predict(u[k, 1], u[k, 0])
+        d = np.linalg.norm(q[k + 1, 1, :3] - q[k + 1, 0, :3]) + rng.normal(0.0, math.sqrt(cfg.r_m2), 2)
+        f.update([RangeMeasurement(float(v), 0) for v in d])
+        out[k + 1] = nees(x_true[k + 1], f.x_hat_i, f.P_i)
+    return out, f
+
+
+@pytest.fixture(scope="module")
+def single_range_runs():
+    return [_single_range_run(400 + s, SINGLE_CONFIG, TF_SINGLE_S)[0] for s in range(N_RUNS_SINGLE)]
+
+
+def test_single_range_neighbour_follower_is_consistent(single_range_runs):
+    """Leader hovering, follower on random smooth inputs, ranges to the leader only: after the
+    last scheduled batch solve (8 s) the mean NEES (4 states) at 10 and 15 s lies in the 95 %
+    band of 16 runs, [2.74, 5.50] (two correlated tests at 95 % each).  Without the curvature
+    moments and the extended batch schedule the same runs give means in the hundreds."""
+    lo, hi = _band(N_RUNS_SINGLE, KAPPA)
+    for t in (10.0, 15.0):
+        k = int(round(t / SINGLE_CONFIG.ts_s))
+        mean_nees = float(np.mean([run[k] for run in single_range_runs]))
+        assert lo <= mean_nees <= hi, (t, mean_nees, lo, hi)
+
+
+def _tangent_basis(u):
+    a = np.cross(u, [0.0, 0.0, 1.0])
+    a /= np.linalg.norm(a)
+    return a, np.cross(u, a)
+
+
+def test_range_curvature_moments_match_points_on_the_sphere():
+    """Independent computation: sample points *on* the range sphere (central projection of a
+    Gaussian tangent error t, plus a small radial error) and compare their mean and radial
+    variance with the second-order moments.  With w = |t|^2 the radial error is
+    d (1 + w/d^2)^(-1/2) - d = -(w / 2d) + 3 w^2 / (8 d^3) - ...; the first neglected terms are
+    3 E w^2 / (8 d^3) = 4.9e-4 m on the mean (against a shift of 0.020 m) and
+    -(3/2) Cov(w, w^2) / (d^2 Var w) = -9.6 % on the radial variance.  Monte Carlo standard
+    errors (4e5 samples): 4e-5 m, and 0.6 % on a variance (kurtosis of chi-square(1): 15).
+    Tolerances: 2x the first neglected term + 4 standard errors."""
+    rng = np.random.default_rng(31)
+    d = 3.0
+    u = np.array([2.0, 2.0, 1.0]) / 3.0
+    a, b = _tangent_basis(u)
+    var_a, var_b, var_r = 0.1, 0.02, 1e-6
+    x = np.concatenate([d * u, [0.4]])
+    P = np.zeros((4, 4))
+    P[:3, :3] = var_a * np.outer(a, a) + var_b * np.outer(b, b) + var_r * np.outer(u, u)
+    P[3, 3] = 0.05
+    x_m, P_m, c, beta = range_curvature_moments(x, P)
+    assert beta == pytest.approx(1.0 - var_r / (0.5 * (var_a + var_b)))
+    assert c > 1.0                         # the linearized radial variance is far too small
+    n = 400_000
+    t = rng.normal(size=(n, 1)) * math.sqrt(var_a) * a + rng.normal(size=(n, 1)) * math.sqrt(var_b) * b
+    s = rng.normal(size=(n, 1)) * math.sqrt(var_r)
+    pts = (d + s) * (d * u + t) / np.linalg.norm(d * u + t, axis=1, keepdims=True)
+    shift = (pts.mean(axis=0) - d * u) @ u
+    e4 = 3 * var_a ** 2 + 3 * var_b ** 2 + 2 * var_a * var_b          # E|t|^4
+    tol_mean = 2 * 3 * e4 / (8 * d ** 3) + 4 * math.sqrt((var_a ** 2 + var_b ** 2) / (2 * d * d) / n)
+    assert abs(shift - (x_m[:3] - x[:3]) @ u) < tol_mean, (shift, (x_m[:3] - x[:3]) @ u, tol_mean)
+    assert abs(shift) > 10 * tol_mean      # the effect tested is not within the tolerance
+    rad_var = float(np.var(pts @ u))
+    expected = u @ P_m[:3, :3] @ u
+    ew, ew2 = var_a + var_b, e4
+    ew3 = 15 * var_a ** 3 + 15 * var_b ** 3 + 9 * var_a * var_b * (var_a + var_b)
+    rel_next = 1.5 * (ew3 - ew * ew2) / (d * d * 2 * (var_a ** 2 + var_b ** 2))
+    assert abs(rad_var / expected - 1.0) < 2 * rel_next + 4 * math.sqrt(14 / n), (rad_var, expected, rel_next)
+    assert rad_var > 20 * var_r
+    # tangent variances and the yaw are left as they are
+    assert a @ P_m[:3, :3] @ a == pytest.approx(var_a) and P_m[3, 3] == P[3, 3]
+    assert x_m[3] == x[3]
+
+
+def test_range_curvature_moments_leave_a_round_prior_alone():
+    # no range yet: the Gaussian prior is the posterior (beta = 0), and the filter reports it
+    x, P = np.array([3.0, 1.0, 0.5, 0.2]), np.diag([0.4, 0.4, 0.4, 0.3])
+    x_m, P_m, _, beta = range_curvature_moments(x, P)
+    assert beta == 0.0 and np.array_equal(x_m, x) and np.array_equal(P_m, P)
+    f = DecentralizedEKF(1, x, P0=P)
+    assert np.array_equal(f.x_hat_i, f.x) and np.array_equal(f.P_i, f.P)
+
+
+def test_leader_orbit_moments_match_rotated_samples():
+    """Independent computation: rotate the state about the leader's z axis by a ~ N(0, s2)
+    exactly (R_z(a) p, psi + a) and compare the sample mean and variance along
+    g2 = (-x, -y, 0, 0) with the second-order moments.  Neglected: the a^4 / 24 term of the
+    mean, s2^2 / 8 |g2| = 6e-4 m here (against a shift of 0.06 m); on the variance
+    Var(cos a) = (1 - exp(-s2))^2 / 2 = (s2^2 / 2)(1 - s2 + ...), -4 %; standard errors
+    (4e5 samples) 1e-4 m and 0.6 % (kurtosis 15, as above).  Tolerances: 2x the first
+    neglected term + 4 standard errors."""
+    rng = np.random.default_rng(32)
+    x = np.array([2.4, 1.8, 0.7, 0.3])
+    g = np.array([-x[1], x[0], 0.0, 1.0])
+    s2 = 0.04
+    P = s2 * np.outer(g, g) + 1e-6 * np.eye(4)
+    s2_cond = 1.0 / (g @ np.linalg.solve(P, g))
+    x_m, P_m = leader_orbit_moments(x, P)
+    aa = rng.normal(size=400_000) * math.sqrt(s2_cond)
+    c, s = np.cos(aa), np.sin(aa)
+    px = c * x[0] - s * x[1]
+    py = s * x[0] + c * x[1]
+    g2 = np.array([-x[0], -x[1]])
+    n2 = g2 / np.linalg.norm(g2)
+    proj = (np.stack([px, py], axis=1) - x[:2]) @ n2
+    shift_model = (x_m[:2] - x[:2]) @ n2
+    tol = 2 * s2_cond ** 2 / 8 * np.linalg.norm(g2) + 4 * 1e-4
+    assert abs(proj.mean() - shift_model) < tol, (proj.mean(), shift_model, tol)
+    assert abs(shift_model) > 20 * tol
+    var_model = n2 @ (P_m[:2, :2] - P[:2, :2]) @ n2
+    assert abs(proj.var() / var_model - 1.0) < 2 * s2_cond + 4 * math.sqrt(14 / 400_000)
+
+
+def test_batch_schedule_extends_while_the_posterior_is_curved():
+    """Everything hovers for the first 8 s (no relative motion: the ranges fix |1p| only), then
+    moves: the 8 s solve is still far from linear (curvature ratio c >> 1), so the history is
+    kept and re-solved every batch_extension_period_s until the motion has made it linear;
+    the fixed schedule drops it at 8 s."""
+    cfg = SINGLE_CONFIG
+    _, f = _single_range_run(500, cfg, 14.0, leader_hover=False, hover_s=8.0)
+    assert f.n_batch_extensions >= 1
+    assert f._history is None and f.curvature_ratio() <= cfg.batch_release_curvature
+    assert f.n_batch_solves == len(cfg.batch_times_s) + f.n_batch_extensions
+    _, g = _single_range_run(500, replace(cfg, batch_release_curvature=None), 14.0,
+                             leader_hover=False, hover_s=8.0)
+    assert g.n_batch_extensions == 0 and g.n_batch_solves == len(cfg.batch_times_s)
+    # leader hovering for good: the rotation about it stays unobservable, c stays large, and
+    # the history is capped at batch_max_history_s
+    short = replace(cfg, batch_max_history_s=12.0)
+    _, h = _single_range_run(501, short, 14.0)
+    assert h._history is None and h.n_batch_extensions == 2        # 10 s and 12 s
