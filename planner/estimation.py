@@ -994,17 +994,18 @@ def range_curvature_moments(x_i, P_i):
     """
     x = np.asarray(x_i, dtype=float)
     P = np.asarray(P_i, dtype=float)
-    p = x[:3]
-    d = math.sqrt(float(p @ p))
+    px, py, pz = x[:3].tolist()                # scalar arithmetic: called every step
+    d = math.sqrt(px * px + py * py + pz * pz)
     if d < _MIN_RANGE_M:
         return x.copy(), P.copy(), 0.0, 0.0
-    u = p / d
-    Pp = P[:3, :3]
-    Pu = Pp @ u
-    rad = float(u @ Pu)
+    u = (px / d, py / d, pz / d)
+    Pp = P[:3, :3].tolist()
+    Pu = [Pp[i][0] * u[0] + Pp[i][1] * u[1] + Pp[i][2] * u[2] for i in range(3)]
+    rad = Pu[0] * u[0] + Pu[1] * u[1] + Pu[2] * u[2]
     # tr(P_t) = tr(P_pp) - u^T P_pp u;  tr(P_t^2) = tr(P_pp^2) - 2 |P_pp u|^2 + (u^T P_pp u)^2
-    tr_t = float(np.trace(Pp)) - rad
-    tr_t2 = float(np.sum(Pp * Pp)) - 2.0 * float(Pu @ Pu) + rad * rad
+    tr_t = Pp[0][0] + Pp[1][1] + Pp[2][2] - rad
+    tr_t2 = (sum(v * v for row in Pp for v in row) - 2.0 * (Pu[0] ** 2 + Pu[1] ** 2 + Pu[2] ** 2)
+             + rad * rad)
     shift = tr_t / (2.0 * d)
     var = tr_t2 / (2.0 * d * d)
     c = (shift * shift + var) / rad if rad > 0.0 else math.inf
@@ -1013,8 +1014,9 @@ def range_curvature_moments(x_i, P_i):
         beta = 0.0
     x_out, P_out = x.copy(), P.copy()
     if beta > 0.0:
-        x_out[:3] -= beta * shift * u
-        P_out[:3, :3] += beta * var * np.outer(u, u)
+        u_arr = np.array(u)
+        x_out[:3] -= (beta * shift) * u_arr
+        P_out[:3, :3] += (beta * var) * np.outer(u_arr, u_arr)
     return x_out, P_out, c, beta
 
 
@@ -1035,10 +1037,15 @@ def leader_orbit_moments(x_i, P_i, weight: float = 1.0):
     """
     x = np.asarray(x_i, dtype=float)
     P = np.asarray(P_i, dtype=float)
-    g = np.array([-x[1], x[0], 0.0, 1.0])
+    px, py = float(x[0]), float(x[1])
+    g = np.array([-py, px, 0.0, 1.0])
     s2 = 1.0 / float(g @ np.linalg.solve(P, g))
-    g2 = np.array([-x[0], -x[1], 0.0, 0.0])
-    return x + (0.5 * weight * s2) * g2, P + (0.5 * weight * s2 * s2) * np.outer(g2, g2)
+    x_out, P_out = x.copy(), P.copy()
+    w_mean, w_cov = 0.5 * weight * s2, 0.5 * weight * s2 * s2        # g2 = (-x, -y, 0, 0)
+    x_out[0] -= w_mean * px
+    x_out[1] -= w_mean * py
+    P_out[:2, :2] += w_cov * np.array([[px * px, px * py], [px * py, py * py]])
+    return x_out, P_out
 
 
 def nees(x_true, x_hat, P) -> float:
