@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -257,6 +258,17 @@ def bench(n_rep: int = 300, seed: int = 0, with_batch: bool = True) -> list[dict
             elapsed = time.perf_counter() - t0
     rows.append({"case": "centralized, 8 robots: step with the batch solve of an 8 s history",
                  "us_per_step": elapsed * 1e6})
+    # a whole episode, as sim.kinematic.replay runs it: 3 robots, 15 s, 2 decentralized
+    # followers exchanging estimates (every pair measured), batch solves included
+    cfg_e = EstimationConfig(d_up_m=np.inf)
+    k_e = int(round(15.0 / cfg_e.ts_s))
+    q0_e = random_formation(rng, 3)
+    u_e = random_inputs(rng, 3, k_e, cfg_e.ts_s)
+    t0, c0 = time.perf_counter(), time.process_time()
+    run_decentralized(rng, q0_e, u_e, cfg_e)
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
+    rows.append({"case": f"decentralized episode, 3 robots, 15 s ({k_e} steps x 2 followers)",
+                 "us_per_step": elapsed * 1e6 / k_e, "s_total": elapsed, "s_cpu": cpu})
     return rows
 
 
@@ -294,15 +306,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-batch", action="store_true", help="skip timing the batch solve")
     args = ap.parse_args(argv)
     rows = bench(args.repeat, with_batch=not args.no_batch)
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
     study = nees_study(args.nees) if args.nees > 0 else None
     if args.json:
-        json.dump({"timing": rows, "nees": study}, sys.stdout, indent=2)
+        json.dump({"timing": rows, "nees": study, "load_average": load}, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
+    if load is not None:
+        print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores")
     width = max(len(r["case"]) for r in rows)
     print(f"{'case':<{width}} {'us/step':>10}")
     for r in rows:
-        print(f"{r['case']:<{width}} {r['us_per_step']:>10.1f}")
+        extra = f"   (whole run {r['s_total']:.2f} s, CPU {r['s_cpu']:.2f} s)" if "s_total" in r else ""
+        print(f"{r['case']:<{width}} {r['us_per_step']:>10.1f}{extra}")
     if study is not None:
         print(f"\nMonte Carlo: {study['n_runs']} runs, {study['n_robots']} robots, "
               f"tf = {study['tf_s']} s, Ts = {study['ts_s']} s")

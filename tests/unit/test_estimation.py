@@ -579,3 +579,45 @@ def test_batch_schedule_extends_while_the_posterior_is_curved():
     short = replace(cfg, batch_max_history_s=12.0)
     _, h = _single_range_run(501, short, 14.0)
     assert h._history is None and h.n_batch_extensions == 2        # 10 s and 12 s
+
+
+def test_batch_closed_form_equals_step_by_step_propagation_and_finite_differences():
+    """The batch problem evaluates x(t_k) in closed form in x(t0); independent computation:
+    leader_frame_step applied step by step (per follower), ranges from those states, and
+    central finite differences of the ranges for the Jacobian (O(eps^2) = 1e-10 truncation)."""
+    from planner.estimation import BatchHistory, _BatchProblem
+    rng = np.random.default_rng(41)
+    n, k_steps, dt = 4, 80, 0.05
+    u = random_inputs(rng, n, k_steps, dt)
+    u[:, :, 3] *= 2.0                       # large turns: the closed form's rotations matter
+    hist = BatchHistory(n - 1)
+    pairs = np.array([[0, 1], [2, 1], [3, 0], [2, 3]])
+    sel = np.zeros((len(pairs), n))
+    sel[np.arange(len(pairs)), pairs[:, 0]] += 1.0
+    sel[np.arange(len(pairs)), pairs[:, 1]] -= 1.0
+    sel = sel[:, 1:]
+    offsets = rng.normal(size=(len(pairs), 3))
+    for k in range(k_steps):
+        hist.add_step(ZohGroupStep(u[k], dt), np.zeros((12, 12)))
+        if k % 7 == 0:
+            hist.add_ranges(sel, offsets, np.ones(len(pairs)), 0.01 * np.eye(len(pairs)))
+    prob = _BatchProblem(hist)
+    x0 = rng.normal(size=12) * np.array([3, 3, 1, 1.5] * 3)
+    xs = prob.states(x0)
+    ref = np.empty((k_steps + 1, 3, 4))
+    ref[0] = x0.reshape(3, 4)
+    for k in range(k_steps):
+        for f in range(3):
+            ref[k + 1, f] = leader_frame_step(ref[k, f], u[k, f + 1], u[k, 0], dt)[0]
+    assert np.allclose(xs[..., :3], ref[..., :3], atol=1e-12)
+    assert np.allclose(np.cos(xs[..., 3] - ref[..., 3]), 1.0, atol=1e-14)
+    h, H = prob.ranges(x0, want_jac=True)
+    steps = [k + 1 for k in range(k_steps) if k % 7 == 0]
+    h_ref = np.concatenate([np.linalg.norm(sel @ ref[s, :, :3] + offsets, axis=1) for s in steps])
+    assert np.allclose(h, h_ref, atol=1e-12)
+    eps = 1e-5
+    for c in range(12):
+        d = np.zeros(12)
+        d[c] = eps
+        fd = (prob.ranges(x0 + d)[0] - prob.ranges(x0 - d)[0]) / (2 * eps)
+        assert np.allclose(fd, H[:, c], atol=1e-8)
