@@ -34,7 +34,13 @@ one step at once; (ii) batch MAP re-solves of the whole history at ``batch_times
 start (:func:`batch_map`), after which the covariance is recursed along the MAP trajectory;
 (iii) after the last of them, first-estimate Jacobians (F and H along the open-loop
 propagation of the last MAP state), so that directions the motion leaves unobservable stay
-unobservable.  The decentralized filter fuses the ranges to other followers by covariance
+unobservable.  The history is released only when the MAP covariance is "linear enough"
+(``batch_release_curvature``), else re-solved every 2 s up to 60 s; and the decentralized
+filter reports the second-order moments of the posterior its linearized ``(x, P)`` stands for
+(:func:`leader_orbit_moments`, :func:`range_curvature_moments`: the arc of the rotation about
+the leader and the range sphere, which matter with a single range neighbour).  The batch
+problem is evaluated in closed form in x(t0) (:class:`BatchHistory`).  The decentralized
+filter fuses the ranges to other followers by covariance
 intersection (:func:`ci_weight`, ``neighbor_fusion="ci"``); the lead's plain "consider"
 scheme (``neighbor_fusion="consider"``) is kept and measured over-confident.  The measured
 NEES is in ``docs/estimation.md`` and pinned by ``tests/unit/test_estimation.py``.
