@@ -359,6 +359,25 @@ def is_spd(P: np.ndarray) -> bool:
     return True
 
 
+def _gain(PHt: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Kalman gain ``K = P H^T S^-1`` (``PHt`` (n, m), S (m, m) symmetric positive definite);
+    closed-form inverse for m = 1, 2 (the usual one or two ranges of a pair), else a solve.
+    Raises numpy.linalg.LinAlgError if S is singular."""
+    m = S.shape[0]
+    if m == 1:
+        s = float(S[0, 0])
+        if not s > 0.0:
+            raise np.linalg.LinAlgError("singular innovation covariance")
+        return PHt / s
+    if m == 2:
+        a, b, c, d = S.ravel().tolist()
+        det = a * d - b * c
+        if not det > 0.0:
+            raise np.linalg.LinAlgError("singular innovation covariance")
+        return PHt @ (np.array([[d, -b], [-c, a]]) / det)
+    return np.linalg.solve(S, PHt.T).T
+
+
 def _chol_ok(P: np.ndarray) -> bool:
     """:func:`is_spd` for a matrix symmetric by construction: finite and Cholesky succeeds."""
     if not np.isfinite(P).all():
@@ -581,7 +600,7 @@ def iterated_update(x, P, z, h_fn: Callable[[np.ndarray], tuple[np.ndarray, np.n
         h, H = h_fn(x_k) if (done > 1 or first is None) else first
         PHt = P @ H.T
         S = H @ PHt + R
-        K = np.linalg.solve(S, PHt.T).T          # P H^T S^-1 (S symmetric positive definite)
+        K = _gain(PHt, S)                        # P H^T S^-1 (S symmetric positive definite)
         x_new = x_prior + K @ (z - h - H @ (x_prior - x_k))
         step = float(np.max(np.abs(x_new - x_k)))
         x_k = x_new
@@ -592,7 +611,7 @@ def iterated_update(x, P, z, h_fn: Callable[[np.ndarray], tuple[np.ndarray, np.n
         h, H = h_fn(x_k)
         PHt = P @ H.T
         S = H @ PHt + R
-        K = np.linalg.solve(0.5 * (S + S.T), PHt.T).T
+        K = _gain(PHt, 0.5 * (S + S.T))
     P_post = joseph_update(P, K, H, R)
     if wrap_yaw:
         x_k[3::KAPPA] = wrap_angle(x_k[3::KAPPA])
@@ -922,7 +941,7 @@ def _covariance_along(prob: _BatchProblem, x0, P0, mask) -> np.ndarray:
         else:
             H, Rm = H_all[sl][m], R[np.ix_(m, m)]
         PHt = P @ H.T
-        K = np.linalg.solve(H @ PHt + Rm, PHt.T).T
+        K = _gain(PHt, H @ PHt + Rm)
         P = joseph_update(P, K, H, Rm)
     advance(prob.K)
     return P
