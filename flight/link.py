@@ -38,6 +38,7 @@ import enum
 import logging
 import math
 import select
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -76,9 +77,12 @@ __all__ = [
     "Setpoint",
     "SetpointSource",
     "SetpointStreamer",
+    "LOCKSTEP_MARKER_NAME",
     "ReceiveMonitor",
     "TickedCommand",
     "TickedOffboardEngagement",
+    "lockstep_marker",
+    "parse_lockstep_marker",
     "velocity_setpoint_message",
 ]
 
@@ -450,6 +454,9 @@ class VehicleLink:
         self._packets_received = 0
         self._bad_packets = 0
         self._ignored_other = 0
+        #: called with the transport in :meth:`connect`, before the receive thread starts
+        #: (a lockstep harness's :class:`ReceiveMonitor` installs itself there)
+        self.on_transport: Callable[[Transport], None] | None = None
         self._rejected: dict[str, int] = {}
 
     # -- lifecycle --
@@ -492,6 +499,8 @@ class VehicleLink:
                 tlog.close()
             raise
         self._mav, self._tlog, self._transport = mav, tlog, transport
+        if self.on_transport is not None:   # before the receive thread starts
+            self.on_transport(transport)
         self._boot_monotonic = time.monotonic()
         self._stop.clear()
         self._threads = [
@@ -1337,23 +1346,61 @@ class SetpointStreamer:
 
 
 # --- tick-driven commands (lockstep simulation) ---------------------------------------------
+#: Lockstep simulation: the marker a simulation harness and a daemon put in the MAVLink
+#: stream after the datagrams of one clock step (NAMED_VALUE_INT named ``lockstep``:
+#: ``value`` the step, ``time_boot_ms`` how many datagrams its sender had sent on that path
+#: before it), so the receiver can tell it has every one of them even if the kernel
+#: delivers loopback datagrams late (under load the softirq that does it is deferred).
+LOCKSTEP_MARKER_NAME = b"lockstep"
+#: the harness's markers come from this system id (no vehicle's: a link ignores them)
+LOCKSTEP_MARKER_SYSTEM_ID = 255
+LOCKSTEP_MARKER_COMPONENT_ID = 0
+
+
+def lockstep_marker(mav, step: int, sent_before: int) -> bytes:
+    """Encode a lockstep marker with codec ``mav`` (its source ids)."""
+    return mavlink2.MAVLink_named_value_int_message(
+        int(sent_before) & 0xFFFFFFFF, LOCKSTEP_MARKER_NAME, int(step)).pack(mav)
+
+
+def parse_lockstep_marker(data: bytes) -> tuple[int, int] | None:
+    """(step, sent_before) if ``data`` is one MAVLink 2 lockstep marker, else None."""
+    if len(data) < 12 or data[0] != 0xFD or data[1] > 18:
+        return None
+    if int.from_bytes(data[7:10], "little") != mavlink2.MAVLINK_MSG_ID_NAMED_VALUE_INT:
+        return None
+    payload = bytes(data[10:10 + data[1]]).ljust(18, b"\0")
+    sent_before, step, name = struct.unpack("<Ii10s", payload)
+    if name.rstrip(b"\0") != LOCKSTEP_MARKER_NAME:
+        return None
+    return step, sent_before
+
+
 class ReceiveMonitor:
     """Lockstep simulation: tells when a link's receive thread has handled every datagram
-    waiting on its UDP socket, so that a tick reads exactly what the simulator sent before
-    it (the thread counts as busy from the moment a datagram is known to be there until
-    it asks for the next one).  Wraps the transport's ``recv``; other transports: no-op.
+    sent to it before a lockstep marker (:func:`lockstep_marker`), or, without markers,
+    every datagram waiting on its UDP socket.  The thread counts as busy from the moment a
+    datagram is known to be there until it asks for the next one.  Wraps the transport's
+    ``recv``; other transports than UDP: no-op.
     """
 
     def __init__(self, link: VehicleLink) -> None:
-        transport = link._transport
-        self._sock = getattr(transport, "_sock", None) if transport is not None else None
-        self._orig = transport.recv if transport is not None else None
+        if link.connected:
+            raise ValueError("ReceiveMonitor: create it before the link connects (it must see "
+                             "every datagram)")
+        self._sock = None
+        self._orig = None
         self._cond = threading.Condition()
         self._busy = False
-        if self._sock is not None and getattr(transport, "datagram", False):
+        self.received = 0            # datagrams other than markers
+        self.marker: tuple[int, int] | None = None   # the newest (step, sent_before)
+        link.on_transport = self._install
+
+    def _install(self, transport) -> None:
+        sock = getattr(transport, "_sock", None)
+        if sock is not None and getattr(transport, "datagram", False):
+            self._sock, self._orig = sock, transport.recv
             transport.recv = self._recv
-        else:
-            self._sock = None
 
     def _readable(self) -> bool:
         try:
@@ -1373,20 +1420,52 @@ class ReceiveMonitor:
             return b""
         with self._cond:
             self._busy = True   # before the datagram leaves the socket
-        return self._orig(0.0)
+        data = self._orig(0.0)
+        if data:
+            mark = parse_lockstep_marker(data)
+            with self._cond:
+                if mark is None:
+                    self.received += 1
+                elif self.marker is None or mark[0] > self.marker[0]:
+                    self.marker = mark
+        return data
 
-    def drained(self, timeout_s: float) -> bool:
-        """Block until no datagram waits and none is being handled (True), or timeout."""
+    def _idle(self, count: int = 0) -> bool:
+        return not self._busy and self.received >= count and not self._readable()
+
+    def drained(self, timeout_s: float, count: int = 0) -> bool:
+        """Block until at least ``count`` datagrams have arrived, none waits and none is
+        being handled (True), or timeout (False)."""
         if self._sock is None:
             return True
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while self._busy or self._readable():
+            while not self._idle(count):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
                 self._cond.wait(min(left, 0.002))
         return True
+
+    def synced(self, step: int, timeout_s: float) -> bool:
+        """Once a marker has ever arrived: block until the marker of ``step`` (or a later
+        one) and every datagram sent before it have been handled.  Before the first
+        marker: :meth:`drained`."""
+        if self._sock is None:
+            return True
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                m = self.marker
+                if m is None:
+                    break
+                if m[0] >= step and self._idle(m[1]):
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.002))
+        return self.drained(max(0.0, deadline - time.monotonic()))
 
 
 class TickedCommand:

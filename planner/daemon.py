@@ -370,7 +370,7 @@ class Daemon:
                 if stop.is_set():
                     break
                 if callable(sync):
-                    sync()
+                    sync(c.step)
                 clock.commit(c.t_s)
                 cpu_begin = time.thread_time()
                 try:
@@ -380,7 +380,7 @@ class Daemon:
                     self.count("tick.errors")
                 if callable(done):
                     try:
-                        done()
+                        done(step=c.step)
                     except Exception:
                         log.exception("link tick_done failed")
                         self.count("link.tick_errors")

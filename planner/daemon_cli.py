@@ -23,8 +23,10 @@ import numpy as np
 
 from flight import protocol
 from flight.cli import positive_float
-from flight.link import (CommandError, FlightError, LinkConfig, ReceiveMonitor, SetpointStreamer,
-                         StreamerConfig, TickedCommand, TickedOffboardEngagement, VehicleLink)
+from flight.link import (LOCKSTEP_MARKER_NAME, CommandError, FlightError, LinkConfig,
+                         ReceiveMonitor, SetpointStreamer, StreamerConfig, TickedCommand,
+                         TickedOffboardEngagement, VehicleLink)
+from flight.protocol import mavlink2
 from planner.config import SwarmConfig, load_swarm_config
 from planner.daemon import Daemon
 from planner.peers import Kind, PeerBus, zenoh_config
@@ -48,7 +50,8 @@ class FlightLinkAdapter:
     #: lockstep: wall time :meth:`sync` waits for the receive thread
     SYNC_TIMEOUT_S = 5.0
 
-    def __init__(self, link: VehicleLink, streamer: SetpointStreamer, lockstep: bool = False) -> None:
+    def __init__(self, link: VehicleLink, streamer: SetpointStreamer, lockstep: bool = False,
+                 monitor: ReceiveMonitor | None = None) -> None:
         self.link = link
         self.streamer = streamer
         self.lockstep = bool(lockstep)
@@ -57,7 +60,7 @@ class FlightLinkAdapter:
         self._requested = False
         self._requests: list[TickedCommand] = []
         self._engagement: TickedOffboardEngagement | None = None
-        self._rx = ReceiveMonitor(link) if self.lockstep and link.connected else None
+        self._rx = monitor   # lockstep: created before the link connected
         self.sync_timeouts = 0
 
     def telemetry(self) -> VehicleTelemetry:
@@ -113,16 +116,19 @@ class FlightLinkAdapter:
         self._engagement = None
         return True
 
-    def sync(self) -> None:
-        """Wait until the receive thread has handled every packet that has arrived."""
-        if self._rx is not None and not self._rx.drained(self.SYNC_TIMEOUT_S):
+    def sync(self, step: int) -> None:
+        """Wait until the receive thread has handled every packet the simulator sent before
+        clock step ``step`` (its lockstep marker says how many; flight.link.ReceiveMonitor)."""
+        if self._rx is not None and not self._rx.synced(step, self.SYNC_TIMEOUT_S):
             self.sync_timeouts += 1
-            log.warning("lockstep: MAVLink receive thread not idle after %.1f s",
-                        self.SYNC_TIMEOUT_S)
+            log.warning("lockstep step %d: MAVLink packets of the step not all handled after "
+                        "%.1f s (marker %s, %d received)", step, self.SYNC_TIMEOUT_S,
+                        self._rx.marker, self._rx.received)
 
-    def tick_done(self, final: bool = False) -> None:
+    def tick_done(self, step: int | None = None, final: bool = False) -> None:
         """End of a tick: advance the telemetry requests, send the setpoint due (``final``:
-        the last one, now)."""
+        the last one, now), then the lockstep marker of ``step`` (the simulator waits for it
+        and for every datagram before it)."""
         if self._requests and not final:
             try:
                 if self._requests[0].poll() is not None:
@@ -133,6 +139,10 @@ class FlightLinkAdapter:
         if final:
             self.streamer._last_pump_s = None
         self.streamer.pump()
+        if step is not None and not final:
+            link = self.link
+            link.send_message(mavlink2.MAVLink_named_value_int_message(
+                link.stats().packets_sent & 0xFFFFFFFF, LOCKSTEP_MARKER_NAME, int(step)))
 
 
 def _zenoh(args) -> object:
@@ -163,6 +173,7 @@ def cmd_run(args) -> int:
         lockstep = args.clock == "sim"
         clock = LockstepClock(bus) if lockstep else WallClock()
         link = VehicleLink(link_cfg, clock=clock.now_s)
+        monitor = ReceiveMonitor(link) if lockstep else None
         try:
             link.connect()
         except (FlightError, OSError) as exc:
@@ -171,7 +182,8 @@ def cmd_run(args) -> int:
         try:
             streamer = SetpointStreamer(link, StreamerConfig(rate_hz=cfg.daemon.setpoint_rate_hz,
                                                              tick_driven=lockstep))
-            daemon = Daemon(vid, cfg, link=FlightLinkAdapter(link, streamer, lockstep=lockstep),
+            adapter = FlightLinkAdapter(link, streamer, lockstep=lockstep, monitor=monitor)
+            daemon = Daemon(vid, cfg, link=adapter,
                             bus=bus, ranges=bus, clock=clock, lockstep=lockstep)
             log.info("daemon %d of swarm %s: mavlink %s", vid, args.swarm, link_cfg.connection)
             cpu0 = time.process_time()

@@ -52,7 +52,9 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import select
 import socket
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -427,6 +429,9 @@ class Px4LikeAutopilot:
         self._index = int(index)
         self.stats = AutopilotStats()
         self._sock: socket.socket | None = None
+        #: set by a lockstep harness before each step: the number of datagrams it has sent to
+        #: this autopilot so far, all of which the step must have read (None: no waiting)
+        self.expect_packets: int | None = None
         self._remote: tuple[str, int] = (self.config.remote_host, self.config.resolved_remote_port)
         self._mav = mavlink.MAVLink(_DatagramWriter(self), srcSystem=self.config.system_id,
                                     srcComponent=AUTOPILOT_COMPONENT_ID)
@@ -549,6 +554,14 @@ class Px4LikeAutopilot:
         self._step_state = None
         self._step_telemetry = None
         self._receive()
+        want = self.expect_packets
+        if want is not None and self.stats.packets_received < want:
+            # lockstep harness: datagrams sent to us before this step and not delivered yet
+            # (loopback delivery is late under load) are read in this step all the same
+            deadline = time.monotonic() + 5.0
+            while self.stats.packets_received < want and time.monotonic() < deadline:
+                select.select([self._sock], [], [], 0.01)
+                self._receive()
         self._supervise()
         if self._now_s + 1e-9 >= self._next_control_s:
             dt = (self.config.control_period_s if self._last_control_s is None

@@ -31,6 +31,7 @@ import json
 import logging
 import math
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -45,7 +46,9 @@ import numpy as np
 from flight import frames
 from flight.cli import int_at_least, positive_float
 from flight import protocol
-from flight.link import FlightError, LinkConfig, ReceiveMonitor, TickedCommand, VehicleLink
+from flight.link import (LOCKSTEP_MARKER_COMPONENT_ID, LOCKSTEP_MARKER_SYSTEM_ID, FlightError,
+                         LinkConfig, ReceiveMonitor, TickedCommand, VehicleLink, lockstep_marker,
+                         parse_lockstep_marker)
 from flight.protocol import mavlink2
 from flight.tlog import TlogWriter
 from planner.model import leader_frame_state, rigidity_eigenvalue, rot_z, wrap_angle
@@ -163,10 +166,19 @@ class MavlinkTap:
     tap, and gets every autopilot packet while it is enabled.  Every packet crossing is
     written to the .tlog (time stamps: ``epoch0 + sim time``); the daemon's velocity
     setpoints are decoded on the way (``setpoints``: sim time, vx, vy, vz FLU, yaw rate).
-    Polled by the simulation loop (non-blocking), so forwarding happens in simulation order.
+    Polled by the simulation loop, so forwarding happens in simulation order.
+
+    Every hop is counted, so that a poll can wait for what was sent and has not arrived
+    yet (under load the kernel delivers loopback datagrams late): ``n_from`` datagrams read
+    from each client socket, ``n_to_ap`` sent to the autopilot, ``n_from_ap`` read from it,
+    ``n_to_port`` sent to each client port.  The daemon's lockstep markers
+    (:func:`flight.link.lockstep_marker`) are read here and not forwarded;
+    :meth:`mark` sends the tap's own to the daemon.
     """
 
     CLIENTS = ("gcs", "daemon")
+    #: wall time a poll waits for datagrams known to be on their way
+    WAIT_S = 5.0
 
     def __init__(self, vehicle_id: int, ap_address: tuple[str, int], ap_sock: socket.socket,
                  tlog_path: Path, epoch0: float) -> None:
@@ -185,13 +197,21 @@ class MavlinkTap:
         self.epoch0 = epoch0
         self._parser = mavlink2.MAVLink(None)
         self._parser.robust_parsing = True
+        self._marker_mav = mavlink2.MAVLink(None, srcSystem=LOCKSTEP_MARKER_SYSTEM_ID,
+                                            srcComponent=LOCKSTEP_MARKER_COMPONENT_ID)
         self.setpoints: list[tuple[float, float, float, float, float]] = []
         self.packets = {"to_vehicle": 0, "from_vehicle": 0, "dropped": 0}
+        self.n_from = {c: 0 for c in self.CLIENTS}
+        self.n_to_ap = 0
+        self.n_from_ap = 0
+        self.n_to_port: dict[int, int] = {}
+        self.daemon_marker: tuple[int, int] | None = None
+        self.late_waits = 0
 
     def port(self, client: str) -> int:
         return self.socks[client].getsockname()[1]
 
-    def poll(self, sim_time_s: float) -> None:
+    def _read_clients(self, sim_time_s: float) -> None:
         stamp = self.epoch0 + sim_time_s
         for c, s in self.socks.items():
             while True:
@@ -201,10 +221,17 @@ class MavlinkTap:
                     break
                 except OSError:
                     break
+                self.n_from[c] += 1
                 # the client's address is learnt even while closed, so that the autopilot's
                 # packets reach it from the first step after opening (not from its next
                 # heartbeat, a wall-time event: a lockstep run would depend on it)
                 self.peer[c] = addr
+                if c == "daemon":
+                    mark = parse_lockstep_marker(data)
+                    if mark is not None:
+                        if self.daemon_marker is None or mark[0] > self.daemon_marker[0]:
+                            self.daemon_marker = mark
+                        continue
                 if not self.enabled[c]:
                     self.packets["dropped"] += 1
                     continue
@@ -212,15 +239,46 @@ class MavlinkTap:
                     self.ap_sock.sendto(data, self.ap_address)
                 except OSError:
                     continue
+                self.n_to_ap += 1
                 self.packets["to_vehicle"] += 1
                 self.tlog.write(data, stamp)
                 if c == "daemon":
                     self._decode_setpoints(data, sim_time_s)
+
+    def _wait(self, socks, done) -> bool:
+        """Wait (select) until ``done()``; False after WAIT_S (counted in late_waits)."""
+        deadline = time.monotonic() + self.WAIT_S
+        while not done():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.late_waits += 1
+                log.warning("vehicle %d tap: datagrams announced but not arrived after %.0f s",
+                            self.vehicle_id, self.WAIT_S)
+                return False
+            select.select(socks, [], [], min(left, 0.01))
+        return True
+
+    def poll(self, sim_time_s: float, ap_sent: int | None = None,
+             gcs_sent: int | None = None) -> None:
+        """Forward what the clients sent (with ``gcs_sent``: after the ground station's
+        datagrams up to that count have arrived), then what the autopilot sent (with
+        ``ap_sent``: all of its datagrams up to that count)."""
+        self._read_clients(sim_time_s)
+        if gcs_sent is not None and self.n_from["gcs"] < gcs_sent:
+            def gcs_in():
+                self._read_clients(sim_time_s)
+                return self.n_from["gcs"] >= gcs_sent
+            self._wait([self.socks["gcs"]], gcs_in)
+        stamp = self.epoch0 + sim_time_s
         while True:
             try:
                 data, _ = self.ap_sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError, OSError):
+                if ap_sent is not None and self.n_from_ap < ap_sent and \
+                        self._wait([self.ap_sock], lambda: self._readable(self.ap_sock)):
+                    continue
                 break
+            self.n_from_ap += 1
             self.packets["from_vehicle"] += 1
             self.tlog.write(data, stamp)
             for c, s in self.socks.items():
@@ -229,7 +287,37 @@ class MavlinkTap:
                     try:
                         s.sendto(data, addr)
                     except OSError:
-                        pass
+                        continue
+                    self.n_to_port[addr[1]] = self.n_to_port.get(addr[1], 0) + 1
+
+    @staticmethod
+    def _readable(sock) -> bool:
+        return bool(select.select([sock], [], [], 0)[0])
+
+    def sent_to_port(self, port: int) -> int:
+        """Datagrams forwarded to a client bound to ``port``."""
+        return self.n_to_port.get(port, 0)
+
+    def mark(self, step: int) -> None:
+        """Lockstep: tell the daemon that everything of the steps before ``step`` has been
+        sent to it (a marker carrying the count), before the Clock of ``step`` goes out."""
+        addr = self.peer["daemon"]
+        if not self.enabled["daemon"] or addr is None:
+            return
+        try:
+            self.socks["daemon"].sendto(
+                lockstep_marker(self._marker_mav, step, self.sent_to_port(addr[1])), addr)
+        except OSError:
+            pass
+
+    def wait_daemon(self, step: int, sim_time_s: float) -> bool:
+        """Lockstep, after the daemon acknowledged ``step``: read (and forward) everything
+        its tick sent, i.e. up to its marker of ``step`` (False if it does not come)."""
+        def done():
+            self._read_clients(sim_time_s)
+            m = self.daemon_marker
+            return m is not None and m[0] >= step and self.n_from["daemon"] >= m[1] + 1
+        return self._wait([self.socks["daemon"]], done)
 
     def _decode_setpoints(self, data: bytes, t: float) -> None:
         try:
@@ -332,7 +420,8 @@ class SitlRun:
         self.offset_s = 0.0                   # daemon time = sim time + offset
         self.t_handover: float | None = None
         self.phase = "start"
-        self._gcs_monitors: list[ReceiveMonitor] = []
+        self._gcs_monitors: list[tuple[ReceiveMonitor, int, int]] = []   # (monitor, tap, port)
+        self._gcs_links: dict[int, list[VehicleLink]] = {}   # every ground-station link per tap
         self._last_progress = 0.0
         self._daemons_stopped = False
 
@@ -374,11 +463,16 @@ class SitlRun:
         self.progress(self.phase, t, self)
 
     def _step(self, n: int = 1) -> None:
+        """``n`` physics steps; before each, the taps forward everything the clients and the
+        autopilots have sent (waiting for datagrams counted as sent but not yet delivered)
+        and each autopilot is told how many it must have read in its step."""
         fleet = self.fleet
         for _ in range(n):
             t = fleet.world.time_s
-            for tap in self.taps:
-                tap.poll(t)
+            for k, tap in enumerate(self.taps):
+                ap = fleet.autopilots[k]
+                tap.poll(t, ap_sent=ap.stats.messages_sent, gcs_sent=self._gcs_sent(k))
+                ap.expect_packets = tap.n_to_ap
             fleet.step()
             if len(self.truth_t) == 0 or fleet.world.time_s >= self.truth_t[-1] + 0.01 - 1e-9:
                 self.truth_t.append(fleet.world.time_s)
@@ -394,8 +488,8 @@ class SitlRun:
         k = 0
         while True:
             if script is not None:
-                for mon in self._gcs_monitors:
-                    mon.drained(5.0)
+                for mon, k, port in self._gcs_monitors:
+                    mon.drained(5.0, self.taps[k].sent_to_port(port))
                 try:
                     next(script)
                 except StopIteration:
@@ -431,10 +525,17 @@ class SitlRun:
                 connection=f"udpout:127.0.0.1:{tap.port('gcs')}",
                 target_system=tap.vehicle_id, source_system=_GCS_SYSTEM_ID,
                 source_component=_GCS_COMPONENT_ID, ack_timeout_s=2.0), clock=sim_clock)
+            monitor = ReceiveMonitor(link)
             link.connect()
             links.append(link)
             self.gcs.append(link)
-            self._gcs_monitors.append(ReceiveMonitor(link))
+            k = self.taps.index(tap)
+            self._gcs_links.setdefault(k, []).append(link)
+            self._gcs_monitors.append((monitor, k, link.local_address[1]))
+        # the taps learn the links' addresses (their first heartbeat, sent at connect) before
+        # the simulation goes on: forwarding must not start at a thread-timing-dependent step
+        for link, tap in zip(links, self.taps):
+            self._learn_peer(tap, "gcs", link.local_address[1])
         t0 = sim_clock()
         while not all(link.vehicle is not None and link.telemetry().link_alive for link in links):
             if sim_clock() > t0 + 20.0:
@@ -455,6 +556,25 @@ class SitlRun:
                 cmd = TickedCommand(link, command, params, name)
                 while cmd.poll() is None:
                     yield
+
+    def _learn_peer(self, tap: MavlinkTap, client: str, port: int | None = None) -> None:
+        """Block (wall time, no stepping) until ``tap`` has heard from its ``client`` (on
+        ``port``, if given)."""
+        deadline = time.monotonic() + self.cfg.startup_timeout_s
+        while True:
+            tap._read_clients(self.fleet.world.time_s)
+            peer = tap.peer[client]
+            if peer is not None and (port is None or peer[1] == port):
+                return
+            if time.monotonic() > deadline:
+                raise RunError(f"vehicle {tap.vehicle_id}: no datagram from its {client} link "
+                               f"within {self.cfg.startup_timeout_s:.0f} s")
+            self._check_daemons()
+            select.select([tap.socks[client]], [], [], 0.05)
+
+    def _gcs_sent(self, k: int) -> int:
+        """Datagrams the ground-station links of tap ``k`` have sent (open or closed)."""
+        return sum(link.stats().packets_sent for link in self._gcs_links.get(k, ()))
 
     def _close_gcs(self) -> None:
         for link in self.gcs:
@@ -567,6 +687,10 @@ class SitlRun:
             else:
                 time.sleep(0.05)
             self._show(self.fleet.world.time_s)
+        # every tap knows its daemon's address (the daemon's link is up): from the first step
+        # on, the autopilot's packets reach the daemon whatever the daemon's start-up took
+        for tap in self.taps:
+            self._learn_peer(tap, "daemon")
         t = self.fleet.world.time_s
         self.t_handover = t
         # daemon time: 0 at the hand-over (lockstep), or the wall clock (real time)
@@ -594,6 +718,9 @@ class SitlRun:
         while fleet.world.time_s < t_end - 1e-9:
             t = fleet.world.time_s
             if self.clock.due(t):
+                if not cfg.realtime:
+                    for tap in self.taps:
+                        tap.mark(self.clock.step)
                 msg = self.clock.publish(t)
                 if not cfg.realtime and not self.barrier.wait_all(msg.step, cfg.stall_timeout_s,
                                                                   alive):
@@ -604,6 +731,9 @@ class SitlRun:
                     raise RunError(f"daemons {behind} did not acknowledge clock step "
                                    f"{msg.step} (t = {msg.t_s:.2f} s) within "
                                    f"{cfg.stall_timeout_s:.0f} s of wall time\n{tails}")
+                if not cfg.realtime:
+                    for tap in self.taps:
+                        tap.wait_daemon(msg.step, t)
             for _ in range(steps_per_tick):
                 self._step()
                 self.radio.sample(fleet.world.time_s, fleet.world.positions_enu_m())

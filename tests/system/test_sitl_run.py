@@ -5,8 +5,9 @@ and the clock on loopback Zenoh, three `cg-planner run` daemons as separate proc
   lands, and ends with a smaller estimation error and covariance than it started with;
   its .tlogs hold the whole flight (ground station and daemon traffic), its processes
   are all gone afterwards;
-* the same seeded run, run again, records exactly the same thing (truth, estimates,
-  setpoints, plans: bit for bit), which is what the lockstep barrier is for;
+* the same seeded run, run beside it as `cg-sim run`, records exactly the same thing
+  (truth, estimates, setpoints, plans: bit for bit), which is what the lockstep barrier is
+  for (the two run at once: lockstep results do not depend on the load);
 * a daemon that dies mid-run ends the run with a clear error naming it, and no process
   of the run survives;
 * Ctrl-C stops every daemon and exits 130;
@@ -19,6 +20,7 @@ build machine.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -30,7 +32,7 @@ import numpy as np
 import pytest
 
 from flight.tlog import read_tlog
-from sim.runner import RunConfig, RunError, SitlRun
+from sim.runner import RunConfig, RunError, SitlRun, _jsonable
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -54,15 +56,27 @@ def _pids_alive(pids) -> list[int]:
 
 @pytest.fixture(scope="module")
 def seeded_run(tmp_path_factory):
-    """The seeded 15 s lockstep run (shared by the tests that read it)."""
+    """The seeded 15 s lockstep run, and the same run as `cg-sim run` started beside it
+    (at the same moment, so that both load the same code in a tree others edit)."""
     out = tmp_path_factory.mktemp("seeded_a")
-    run = SitlRun(RunConfig(n_robots=3, duration_s=15.0, seed=0, out_dir=str(out)))
-    return run, run.run(), out
+    out_b = tmp_path_factory.mktemp("seeded_b")
+    twin = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--robots", "3",
+                             "--duration", "15", "--seed", "0", "--out", str(out_b),
+                             "--json", str(out_b / "run.json")], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        run = SitlRun(RunConfig(n_robots=3, duration_s=15.0, seed=0, out_dir=str(out)))
+        res = run.run()
+        _, err = twin.communicate(timeout=600)
+    finally:
+        if twin.poll() is None:
+            twin.kill()
+    return run, res, out, (twin.returncode, err, out_b)
 
 
 @pytest.mark.slow
 def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(seeded_run):
-    run, res, tmp_path = seeded_run
+    run, res, tmp_path, _ = seeded_run
     r = res.record
     # the estimate improved: error and covariance
     assert res.final_rmse < res.initial_rmse, (res.initial_rmse, res.final_rmse)
@@ -101,18 +115,18 @@ _WALL_KEYS = ("wall_s", "solve_time_median_s", "modes_at_mission_end")
 
 
 @pytest.mark.slow
-def test_a_seeded_lockstep_run_is_reproducible(seeded_run, tmp_path):
-    _, first, out_a = seeded_run
-    second = SitlRun(RunConfig(n_robots=3, duration_s=15.0, seed=0, out_dir=str(tmp_path))).run()
-    a, b = np.load(out_a / "recording.npz"), np.load(tmp_path / "recording.npz")
+def test_a_seeded_lockstep_run_is_reproducible(seeded_run):
+    _, first, out_a, (rc, err, out_b) = seeded_run
+    assert rc == 0, err
+    a, b = np.load(out_a / "recording.npz"), np.load(out_b / "recording.npz")
     assert sorted(a.files) == sorted(b.files)
     for key in a.files:     # truth every 10 ms, every State, every setpoint: bit for bit
         assert a[key].shape == b[key].shape and np.array_equal(a[key], b[key]), key
-    assert (out_a / "plans.json").read_text() == (tmp_path / "plans.json").read_text()
-    ra = {k: v for k, v in first.record.items() if k not in _WALL_KEYS}
-    rb = {k: v for k, v in second.record.items() if k not in _WALL_KEYS}
-    assert ra == rb
-    assert first.table == second.table
+    assert (out_a / "plans.json").read_text() == (out_b / "plans.json").read_text()
+    twin = json.loads((out_b / "run.json").read_text())["record"]
+    mine = json.loads(json.dumps(_jsonable(first.record)))
+    assert {k: v for k, v in mine.items() if k not in _WALL_KEYS} == \
+        {k: v for k, v in twin.items() if k not in _WALL_KEYS}
 
 
 @pytest.mark.slow
