@@ -148,7 +148,8 @@ class EstimationConfig:
     batch_release_curvature : the history is dropped after the last of ``batch_times_s`` only
         if the MAP covariance is "linear enough": the curvature ratio ``c`` of
         :func:`range_curvature_moments` (squared second-order range error over the radial
-        variance) at most this for every follower; otherwise another batch solve is scheduled
+        variance; 0.1: an expected NEES excess of 2.5 %) at most this for every follower;
+        otherwise another batch solve is scheduled
         ``batch_extension_period_s`` later, up to ``batch_max_history_s`` (between them the
         filter uses first-estimate Jacobians along the last MAP trajectory).  ``None``: the
         fixed schedule.
@@ -180,7 +181,7 @@ class EstimationConfig:
     first_estimate_jacobians: bool = True
     fej_reset_m: float = 0.2
     fej_reset_rad: float = 0.1
-    batch_release_curvature: float | None = 1.0
+    batch_release_curvature: float | None = 0.1
     batch_max_history_s: float = 60.0
     batch_extension_period_s: float = 2.0
     curvature_correction: bool = True
