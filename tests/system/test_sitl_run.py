@@ -86,6 +86,11 @@ def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(seeded_r
     assert r["daemon_exit_codes"] == {1: 0, 2: 0, 3: 0}
     assert r["barrier_stalls"] == 0
     assert r["clock_ticks"] == 300                                # one per 50 ms of 15 s
+    # every State, Plan, twist, Status and TickAck the observer got was accepted: none was
+    # malformed or a replay (a Status published twice at t = 0 used to be one)
+    counters = run.bus.counters()
+    assert {k: v for k, v in counters.items() if ".rejected." in k} == {}
+    assert counters["tick.accepted"] == 3 * 300 and counters["status.accepted"] > 3 * 20
     assert r["min_height_m"] > 0.2                                # no ground contact
     assert _pids_alive([d.proc.pid for d in run.daemons]) == []
     for name in ("trajectories.png", "lambda_max_P.png", "recording.npz", "plans.json",
