@@ -156,6 +156,30 @@ def test_a_daemon_that_dies_ends_the_run_with_a_clear_error_and_no_survivors(tmp
     assert run.fleet.autopilots == []
 
 
+@pytest.mark.slow
+def test_a_frozen_daemon_stalls_the_barrier_and_the_error_names_it(tmp_path):
+    frozen = {}
+
+    def progress(phase, t, run):
+        if phase == "mission" and not frozen and t - run.t_handover > 0.5:
+            d = run.daemons[2]
+            os.kill(d.proc.pid, signal.SIGSTOP)      # alive, but it acknowledges nothing
+            frozen["pids"] = [x.proc.pid for x in run.daemons]
+
+    run = SitlRun(RunConfig(duration_s=6.0, seed=1, out_dir=str(tmp_path), stall_timeout_s=5.0),
+                  progress)
+    t0 = time.monotonic()
+    with pytest.raises(RunError, match=r"daemons \[3\] did not acknowledge clock step \d+ "
+                                       r"\(t = [\d.]+ s\) within 5 s of wall time") as info:
+        run.run()
+    assert frozen and "last lines of" in str(info.value) and "daemon3.log" in str(info.value)
+    assert time.monotonic() - t0 < 120.0
+    deadline = time.monotonic() + 10.0
+    while _pids_alive(frozen["pids"]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _pids_alive(frozen["pids"]) == []
+
+
 @pytest.mark.parametrize("args, message", [
     (["--robots", "1"], "robots: need an integer in [2, 8]"),
     (["--duration", "-3"], "must be a positive number"),
