@@ -237,11 +237,18 @@ class SafetySection:
     auto_engage: bool = False             # never arm / switch to offboard unless true
     telemetry_max_age_s: float = 0.5      # own velocity older: not used by the EKF
     neighbour_timeout_s: float = 1.0      # a neighbour whose state/twist is older is absent
+    # range guard (planner.safety, docs/math.md): brake while a measured range is below
+    # yl + 3 sigma_r + L * guard_latency_s; the latency covers the range period and the
+    # vehicle's reaction (not its full stopping distance: docs/daemon.md)
+    range_guard: bool = True
+    guard_latency_s: float = 0.25
+    guard_range_max_age_s: float = 0.25   # older ranges neither trip nor clear the guard
 
     def __post_init__(self) -> None:
         for name in ("plan_max_age_s", "neighbour_plan_max_age_s", "telemetry_max_age_s",
-                     "neighbour_timeout_s"):
+                     "neighbour_timeout_s", "guard_latency_s", "guard_range_max_age_s"):
             _number(f"safety.{name}", getattr(self, name), lo=0.0, lo_open=True)
+        _boolean("safety.range_guard", self.range_guard)
         for name in ("brake_s", "hold_s"):
             _number(f"safety.{name}", getattr(self, name), lo=0.0)
         _choice("safety.after_hold", self.after_hold, ("stop_stream", "hold"))

@@ -37,10 +37,12 @@ import numpy as np
 from planner.config import SwarmConfig
 from planner.estimation import DecentralizedEKF, RangeMeasurement
 from planner.gramian import inverse_noise_pairs, prior_info_z
-from planner.optimize import LocalPlanner, NeighbourInfo, PlanResult, Role
+from planner.optimize import (LocalPlanner, NeighbourInfo, PlanResult, Role, clearance_m,
+                              position_sigma_m)
 from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, Status, TickAck,
                                 WireError, is_fresh)
 from planner.ports import Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort, VehicleTelemetry
+from planner.safety import RangeGuard, RangeGuardMonitor
 from planner.spline import InputSpline
 
 __all__ = ["Daemon", "DaemonSnapshot", "SolveJob", "SolverWorker", "select_parent"]
@@ -237,6 +239,14 @@ class Daemon:
             pc.objective_enum)
         self.worker = SolverWorker(self.planner, clock)
         self._inv_noise = float(inverse_noise_pairs(config.range_intensity_m2_s, 2)[0, 1])
+        sf = config.safety
+        pcfg = self.planner.cfg
+        guard = RangeGuard(pcfg.collision_m, math.sqrt(config.estimation.r_m2),
+                           pcfg.max_closing_speed_m_s, sf.guard_latency_s)
+        self._guard = RangeGuardMonitor(guard) if sf.range_guard else None
+        self._guard_band_m = guard.band_m if sf.range_guard else 0.0
+        self._guard_brake = False
+        self._own_ranges: dict[int, tuple[float, float]] = {}   # peer id -> (t, range m)
         self.ekf: DecentralizedEKF | None = None
         self._counters: collections.Counter[str] = collections.Counter()
         self._range_buf: list = []
@@ -611,6 +621,7 @@ class Daemon:
         neighbours = self._neighbour_set(now, nbr_states)
         self._neighbours = tuple(sorted(neighbours))
         self._collect_solve(now)
+        self._guard_step(now)
         if tel.link_alive and neighbours and now >= self._next_replan_s and not self._plan_is_final:
             self._submit_solve(now, nbr_states, neighbours)
         self._command(now, tel, bool(neighbours))
@@ -667,6 +678,14 @@ class Daemon:
         for r in self.ranges.drain_ranges():
             if self.vehicle_id in (r.measurer_id, r.peer_id):
                 self._last_range_ok_s = now
+                self._note_own_range(r)
+
+    def _note_own_range(self, r) -> None:
+        """Keep the latest range this vehicle measured to each peer (for the guard)."""
+        if r.measurer_id == self.vehicle_id and r.peer_id in self.config.swarm.vehicle_ids:
+            old = self._own_ranges.get(r.peer_id)
+            if old is None or r.t_s >= old[0]:
+                self._own_ranges[r.peer_id] = (float(r.t_s), float(r.distance_m))
 
     def _estimate(self, now: float, u_own: np.ndarray) -> None:
         ts = self.config.estimation.ts_s
@@ -682,6 +701,7 @@ class Daemon:
             if other not in self.config.swarm.vehicle_ids:
                 self._counters["range.rejected.unknown_vehicle"] += 1
                 continue
+            self._note_own_range(r)
             self._range_buf.append(r)
         self._record_states(now)
         steps = int(math.floor((target - ekf.t_s) / ts + 1e-9))
@@ -816,6 +836,12 @@ class Daemon:
         positions = {self.vehicle_id: self._own_position()}
         positions.update({j: st.x_hat[:3] for j, st in states.items()})
         parent = select_parent(self.vehicle_id, sw.leader_id, positions, pc.d_up_m)
+        own_sigma = 0.0
+        if not self.is_leader and self._est is not None:
+            try:
+                own_sigma = position_sigma_m(prior_info_z(self._est[2], float(self._est[1][3])))
+            except (np.linalg.LinAlgError, ValueError):
+                own_sigma = 0.0
         infos = []
         for j in sorted(neighbours):
             plan_msg = plans.get(j)
@@ -854,7 +880,9 @@ class Daemon:
             if self.is_leader:
                 tree = True   # every follower in range is a child of the leader
             infos.append(NeighbourInfo(self.config.swarm.index_of(j), pose0, spline,
-                                       self._inv_noise, bool(tree), prior))
+                                       self._inv_noise, bool(tree), prior,
+                                       self._guard_band_m + clearance_m(
+                                           own_sigma, position_sigma_m(prior))))
         if self.is_leader:
             pose0, own_prior, x_hat, P = np.zeros(4), None, np.zeros(4), np.zeros((4, 4))
         else:
@@ -919,6 +947,22 @@ class Daemon:
         self.plan_publications.append((self._plan_seq, self.clock.now_s()))
         del self.plan_publications[:-1000]
 
+    def _guard_step(self, now: float) -> None:
+        """The range guard (planner.safety): brake while a fresh measured range is below
+        its threshold, and bring the next replan forward."""
+        if self._guard is None:
+            return
+        max_age = self.config.safety.guard_range_max_age_s
+        fresh = {j: d for j, (t, d) in list(self._own_ranges.items()) if now - t <= max_age}
+        trips = self._guard.n_trips
+        action = self._guard.step(now, fresh)
+        self._counters["guard.trips"] += self._guard.n_trips - trips
+        self._guard_brake = action.brake
+        if action.replan and not self._plan_is_final:
+            self._counters["guard.replans"] += 1
+            self._next_replan_s = min(self._next_replan_s, now)
+            self._guard.plan_replaced(now)
+
     def plan_valid(self, now: float) -> bool:
         """Own plan in force at ``now``: inside its domain and, unless it is the final plan
         of a fixed-tf run, younger than ``safety.plan_max_age_s``."""
@@ -942,6 +986,13 @@ class Daemon:
         zero = np.zeros(4)
         if self.plan_valid(now):
             self._expired_since = None
+            if self._guard_brake:
+                # a measured range below the guard's threshold: zero velocity, whatever the
+                # plan says, until the range clears (a replan has been brought forward)
+                self._counters["guard.brake_ticks"] += 1
+                self._mode = Mode.BRAKING
+                self._send(zero, now)
+                return
             if have_neighbours:
                 u = self.plan.evaluate(now)[0]
                 lo, hi = self.config.planner.u_low, self.config.planner.u_up

@@ -280,3 +280,32 @@ def test_fixed_tf_stops_replanning_flies_the_final_plan_to_tf_then_brakes(rig):
     assert time.time() >= t_f - 0.1
     assert d.plan is final and d.counters()["solve.submitted"] == submitted  # no replans
     assert wait(lambda: (leader.twist() or True) and d.mode in (Mode.BRAKING, Mode.HOLDING), 5.0)
+
+
+# ---------------------------------------------------------------- range guard
+def test_range_guard_brakes_while_a_measured_range_is_below_its_threshold(rig):
+    """Vehicle 2 starts 1.2 m from the leader, inside yl + 3 sigma_r + L latency (1.0 +
+    0.37 + 0.87 = 2.2 m with the defaults): whatever its plan says, every setpoint is zero
+    while the radio measures that; once the leader is 4 m away the plan flies again."""
+    veh = rig.vehicle(TrackingVehicle(2, (1.2, 0.0, 0.0, 0.0)))
+    lead_veh = rig.vehicle(TrackingVehicle(1, (0.0, 0.0, 0.0, 0.0)))
+    leader = FakeLeader(rig.bus("guard", 1))
+    radio_bus = rig.bus("guard")
+    cfg = config(vehicles={"2": {"x0": [1.2, 0.0, 0.0, 0.0]}})
+    d = rig.daemon(2, cfg, veh, "guard")
+    radio = ScriptedRadio(radio_bus, {1: lead_veh, 2: veh}).start()
+    try:
+        assert wait(lambda: (leader.twist() or True) and d.plan is not None
+                    and d.counters().get("guard.brake_ticks", 0) >= 20, 30.0), d.counters()
+        n = len(veh.setpoints)
+        pump(leader.twist, 1.0)
+        held = veh.setpoints[n:]
+        assert held and all(np.all(setpoint_frd(s) == 0) for s in held)
+        assert d.counters()["guard.trips"] >= 1 and d.counters()["guard.replans"] >= 1
+        assert d.mode is Mode.BRAKING
+        lead_veh._pose[0] = -4.0        # the leader is moved away (scripted truth)
+        assert wait(lambda: (leader.twist() or True) and d.mode is not Mode.BRAKING
+                    and len(veh.setpoints) > 0
+                    and np.any(setpoint_frd(veh.setpoints[-1]) != 0), 20.0), d.counters()
+    finally:
+        radio.stop()
