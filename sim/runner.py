@@ -59,7 +59,7 @@ from sim.experiment import P0_DIAG, initial_configurations, markdown_table, summ
 from sim.radio import RadioDriver
 from sim.radio_model import RadioConfig, RangingRadioModel
 from sim.vehicles import FleetConfig, SitlFleet
-from sim.world import ground_poses
+from sim.world import BoxObstacle, ground_poses
 
 __all__ = ["RunConfig", "RunError", "RunResult", "SitlRun", "run", "register"]
 
@@ -113,6 +113,7 @@ class RunConfig:
     plan_max_age_s: float = 5.0
     daemon_log_level: str = "WARNING"
     swarm: str | None = None         # default: sitl<pid>
+    obstacles: tuple[BoxObstacle, ...] = ()   # static boxes (ranges through them are NLOS)
 
     @property
     def solve_cap_s(self) -> float:
@@ -617,7 +618,8 @@ class SitlRun:
         base, ap_socks = _consecutive_udp_sockets(cfg.n_robots)
         poses = ground_poses([[q[0], q[1], q[3]] for q in q0])
         fleet_cfg = FleetConfig(n_vehicles=cfg.n_robots, poses=poses, local_port_base=0,
-                                remote_port_base=base, autopilot=AutopilotConfig())
+                                remote_port_base=base, autopilot=AutopilotConfig(),
+                                obstacles=tuple(cfg.obstacles))
         self.fleet = SitlFleet(fleet_cfg)
         try:
             self.fleet.start()
@@ -999,9 +1001,27 @@ def register(subparsers) -> None:
     p.add_argument("--json", metavar="FILE", help="write the record and summary as JSON")
     p.add_argument("--config", type=int, default=0, choices=range(4), dest="configuration",
                    help="initial configuration of the experiment (0..3, default 0)")
+    p.add_argument("--obstacle", type=obstacle_arg, action="append", default=[],
+                   metavar="CX,CY,CZ,HX,HY,HZ[,YAW]",
+                   help="a static box: centre (ENU, m), half extents (m), yaw (rad); "
+                        "repeatable; ranges through it get the radio's NLOS bias")
     p.add_argument("--log-level", default="WARNING")
     p.add_argument("--daemon-log-level", default="WARNING")
     p.set_defaults(func=_main)
+
+
+def obstacle_arg(text: str) -> BoxObstacle:
+    """``CX,CY,CZ,HX,HY,HZ[,YAW]`` -> :class:`BoxObstacle` (argparse type)."""
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers CX,CY,CZ,HX,HY,HZ[,YAW], got {text!r}")
+    if len(v) not in (6, 7):
+        raise argparse.ArgumentTypeError(f"expected 6 or 7 numbers CX,CY,CZ,HX,HY,HZ[,YAW], got {text!r}")
+    try:
+        return BoxObstacle(tuple(v[:3]), tuple(v[3:6]), v[6] if len(v) == 7 else 0.0)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc))
 
 
 def _main(args) -> int:
@@ -1022,7 +1042,8 @@ def _main(args) -> int:
     cfg = RunConfig(n_robots=args.robots, duration_s=args.duration, metric=args.metric,
                     seed=args.seed, realtime=args.realtime, out_dir=args.out,
                     configuration=args.configuration, speed=args.speed,
-                    daemon_log_level=str(args.daemon_log_level).upper())
+                    daemon_log_level=str(args.daemon_log_level).upper(),
+                    obstacles=tuple(args.obstacle))
     sys.stderr.write(f"cg-sim run: {cfg.n_robots} vehicles, {cfg.duration_s:g} s, {cfg.metric}, "
                      f"seed {cfg.seed}, {'real time' if cfg.realtime else 'lockstep'}, "
                      f"output in {cfg.out_dir}\n")
