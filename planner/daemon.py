@@ -569,13 +569,19 @@ class Daemon:
             self._counters[name] += n
 
     def counters(self) -> dict[str, int]:
-        """The daemon's counters merged with the bus's."""
+        """The daemon's counters merged with the bus's and the flight link's (``mavlink.*``)."""
         with self._lock:
             own = dict(self._counters)
         try:
             bus = self.bus.counters()
         except Exception:
             bus = {}
+        link_counters = getattr(self.link, "counters", None)   # optional on the port
+        if callable(link_counters):
+            try:
+                own.update(link_counters())        # mavlink.* (flight.link receive path)
+            except Exception:
+                own["link.counters_unavailable"] = 1
         own["cpu.loop_ms"] = int(1e3 * self.loop_cpu_s)
         own["cpu.solver_ms"] = int(1e3 * self.worker.cpu_s)
         own["cpu.ekf_ms"] = int(1e3 * self.ekf_cpu_s)

@@ -63,6 +63,10 @@ class FlightLinkAdapter:
         self._rx = monitor   # lockstep: created before the link connected
         self.sync_timeouts = 0
 
+    def counters(self) -> dict[str, int]:
+        """The MAVLink receive path's counters (flight.link.VehicleLink.counters)."""
+        return self.link.counters()
+
     def telemetry(self) -> VehicleTelemetry:
         snap = self.link.telemetry()
         if snap.link_alive and not self._requested:

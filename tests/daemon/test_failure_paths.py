@@ -309,3 +309,15 @@ def test_range_guard_brakes_while_a_measured_range_is_below_its_threshold(rig):
                     and np.any(setpoint_frd(veh.setpoints[-1]) != 0), 20.0), d.counters()
     finally:
         radio.stop()
+
+
+# ---------------------------------------------------------------- link counters in Status
+def test_mavlink_receive_counters_reach_the_daemon_and_its_status(rig):
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    observer = rig.bus("linkc")
+    d = rig.daemon(2, config(), veh, "linkc")
+    assert wait(lambda: d.counters().get("mavlink.received", 0) > 10)
+    assert d.counters()["mavlink.sent"] > 0
+    assert observer.wait_until(
+        lambda: 2 in observer.latest_statuses()
+        and observer.latest_statuses()[2].counters.get("mavlink.received", 0) > 10, WAIT_S)
