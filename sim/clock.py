@@ -91,6 +91,13 @@ class TickBarrier:
     included, publishes :class:`planner.peers.TickAck` ``(id, step)`` after its tick at
     clock step ``step`` (``cg-planner run --clock sim``); the simulator advances past step
     k only when :meth:`wait_all` says every daemon has acknowledged k.
+
+    Fault injection (``cg-sim run --fault``): :meth:`release` takes a daemon out of the
+    barrier (one the fault plan killed, for good; one it froze, until :meth:`rejoin`), so
+    the simulation goes on without it, as a real vehicle's clock does.  Only the fault
+    plan releases: a daemon that dies unplanned stays in the barrier, and the run ends
+    with an error (``alive()`` of :meth:`wait_all`).  :meth:`last_ack` is each daemon's
+    last acknowledgement received while it was in the barrier.
     """
 
     kinds = (Kind.TICK,)
@@ -98,6 +105,8 @@ class TickBarrier:
     def __init__(self, vehicle_ids: Iterable[int]) -> None:
         self.vehicle_ids = tuple(vehicle_ids)
         self._step: dict[int, int] = {}
+        self._last: dict[int, TickAck] = {}
+        self._released: set[int] = set()
         self._cond = threading.Condition()
         self.stalls = 0
 
@@ -105,9 +114,31 @@ class TickBarrier:
         if not isinstance(msg, TickAck) or msg.vehicle_id not in self.vehicle_ids:
             return
         with self._cond:
+            if msg.vehicle_id in self._released:
+                return      # a released daemon's (or the runner's stand-in) acks do not count
             if msg.step > self._step.get(msg.vehicle_id, -1):
                 self._step[msg.vehicle_id] = msg.step
+                self._last[msg.vehicle_id] = msg
                 self._cond.notify_all()
+
+    def release(self, vehicle_id: int) -> None:
+        """The barrier stops waiting for ``vehicle_id`` (a planned kill or freeze)."""
+        with self._cond:
+            self._released.add(vehicle_id)
+            self._cond.notify_all()
+
+    def rejoin(self, vehicle_id: int) -> None:
+        """The barrier waits for ``vehicle_id`` again (its freeze ended)."""
+        with self._cond:
+            self._released.discard(vehicle_id)
+
+    def released(self) -> frozenset[int]:
+        with self._cond:
+            return frozenset(self._released)
+
+    def last_ack(self, vehicle_id: int) -> TickAck | None:
+        with self._cond:
+            return self._last.get(vehicle_id)
 
     def steps(self) -> dict[int, int]:
         """Latest acknowledged step of each daemon (absent: none yet)."""
@@ -115,7 +146,8 @@ class TickBarrier:
             return dict(self._step)
 
     def _behind(self, step: int) -> list[int]:
-        return [v for v in self.vehicle_ids if self._step.get(v, -1) < step]
+        return [v for v in self.vehicle_ids
+                if v not in self._released and self._step.get(v, -1) < step]
 
     def behind(self, step: int) -> list[int]:
         """Daemons that have not acknowledged ``step`` yet."""

@@ -62,10 +62,18 @@ class RadioDriver:
         ``publish_range(Range)``).
     vehicle_ids : wire id of each model index.
     time_offset_s : added to the simulation time to stamp each range (see module docstring).
+    faults : injected range faults (``sim.faults.RangeDropoutFault`` /
+        ``RangeOutlierFault``, ``cg-sim run --fault``), applied to the model's ranges after
+        the model: a dropout withholds a range, an outlier adds its bias (with probability
+        ``share``, from ``fault_rng``, a generator of its own so that the model's noise
+        stream is the same with and without faults; the result clipped at 0).  Their times
+        are ``sim_time_s - fault_time_origin_s`` (the hand-over in a run).  Counted per
+        fault in :attr:`fault_counts` (``eligible``, ``dropped``, ``outliers``).
     """
 
     def __init__(self, model: RangingRadioModel, bus, vehicle_ids: Sequence[int],
-                 time_offset_s: float = 0.0) -> None:
+                 time_offset_s: float = 0.0, faults: Sequence = (),
+                 fault_time_origin_s: float = 0.0, fault_rng=None) -> None:
         ids = tuple(int(v) for v in vehicle_ids)
         if len(ids) != model.n_vehicles:
             raise ValueError(f"vehicle_ids: need {model.n_vehicles} ids (one per radio), got {len(ids)}")
@@ -82,15 +90,22 @@ class RadioDriver:
         self.time_offset_s = float(time_offset_s)
         self._published = {v: 0 for v in ids}
         self._refused = 0
+        self.faults = tuple(faults)
+        self.fault_time_origin_s = float(fault_time_origin_s)
+        self._fault_rng = fault_rng if fault_rng is not None else np.random.default_rng(0)
+        self.fault_counts = [{"eligible": 0, "dropped": 0, "outliers": 0} for _ in self.faults]
 
     def sample(self, sim_time_s: float, positions_enu_m) -> list[Range]:
         """Measure the pairs whose TDMA slot fell since the last call on the true positions
         ``positions_enu_m`` (n, 3) at ``sim_time_s``, publish each range, return them."""
         out: list[Range] = []
         for m in self.model.sample(sim_time_s, positions_enu_m):
+            a, b = self.vehicle_ids[m.initiator], self.vehicle_ids[m.responder]
+            r = self._apply_faults(m.time_s - self.fault_time_origin_s, a, b, m.range_m)
+            if r is None:
+                continue
             try:
-                msg = Range(self.vehicle_ids[m.initiator], self.vehicle_ids[m.responder],
-                            self.time_offset_s + m.time_s, m.range_m, m.variance_m2)
+                msg = Range(a, b, self.time_offset_s + m.time_s, r, m.variance_m2)
                 self.bus.publish_range(msg)
             except (WireError, ValueError) as exc:
                 self._refused += 1
@@ -103,6 +118,19 @@ class RadioDriver:
             self._published[msg.measurer_id] += 1
             out.append(msg)
         return out
+
+    def _apply_faults(self, t_s: float, a: int, b: int, r: float) -> float | None:
+        for f, counts in zip(self.faults, self.fault_counts):
+            if not f.applies(t_s, a, b):
+                continue
+            counts["eligible"] += 1
+            if f.kind == "range-dropout":
+                counts["dropped"] += 1
+                return None
+            if self._fault_rng.random() < f.share:
+                counts["outliers"] += 1
+                r = max(r + f.bias_m, 0.0)
+        return r
 
     @property
     def stats(self) -> RadioStats:

@@ -52,10 +52,12 @@ from flight.link import (LOCKSTEP_MARKER_COMPONENT_ID, LOCKSTEP_MARKER_SYSTEM_ID
 from flight.protocol import mavlink2
 from flight.tlog import TlogWriter
 from planner.model import leader_frame_state, rigidity_eigenvalue, rot_z, wrap_angle
-from planner.peers import Kind, PeerBus, Plan, State, Status, zenoh_config
+from planner.peers import Kind, PeerBus, Plan, State, Status, TickAck, zenoh_config
 from sim.autopilot import AutopilotConfig, FlightMode, LandedState
 from sim.clock import ClockPublisher, Pacer, TickBarrier
 from sim.experiment import P0_DIAG, initial_configurations, markdown_table, summarize
+from sim.faults import (FreezeFault, KillFault, MavlinkLossFault, RangeDropoutFault,
+                        RangeOutlierFault, check_faults, fault_arg, fault_spec)
 from sim.radio import RadioDriver
 from sim.radio_model import RadioConfig, RangingRadioModel
 from sim.vehicles import FleetConfig, SitlFleet
@@ -114,6 +116,7 @@ class RunConfig:
     daemon_log_level: str = "WARNING"
     swarm: str | None = None         # default: sitl<pid>
     obstacles: tuple[BoxObstacle, ...] = ()   # static boxes (ranges through them are NLOS)
+    faults: tuple = ()               # sim.faults dataclasses (cg-sim run --fault), mission time
 
     @property
     def solve_cap_s(self) -> float:
@@ -143,6 +146,7 @@ class RunConfig:
                 raise ValueError(f"{name}: need a positive number, got {v!r}")
         if self.takeoff_alt_m < 1.5:
             raise ValueError("takeoff_alt_m: at least 1.5 m")
+        check_faults(self.faults, self.n_robots, self.duration_s)
 
 
 @dataclass(frozen=True)
@@ -208,6 +212,19 @@ class MavlinkTap:
         self.n_to_port: dict[int, int] = {}
         self.daemon_marker: tuple[int, int] | None = None
         self.late_waits = 0
+        # fault injection (mavlink-loss): while set, no packet crosses between the autopilot
+        # and the daemon, either way (the lockstep markers still do: they are the
+        # simulation's bookkeeping, not the vehicle's traffic); counted
+        self.link_lost = False
+        # a daemon the fault plan froze or killed: no autopilot packet goes to it (the
+        # markers still do, with unchanged counts).  A stopped process reads nothing; the
+        # kernel would buffer ~200 datagrams and drop the rest, which the lockstep
+        # accounting (markers count what was sent) cannot tell from late ones: the daemon
+        # waited 5 s per step after SIGCONT before this.  Without the markers it waited for
+        # the first one after the thaw, by when its neighbours' acknowledgements it needed
+        # for its first (old) step had been pruned: a 30 s stall
+        self.held = False
+        self.fault_dropped = {"from_daemon": 0, "to_daemon": 0, "held_to_daemon": 0}
 
     def port(self, client: str) -> int:
         return self.socks[client].getsockname()[1]
@@ -235,6 +252,9 @@ class MavlinkTap:
                         continue
                 if not self.enabled[c]:
                     self.packets["dropped"] += 1
+                    continue
+                if c == "daemon" and self.link_lost:
+                    self.fault_dropped["from_daemon"] += 1
                     continue
                 try:
                     self.ap_sock.sendto(data, self.ap_address)
@@ -284,6 +304,9 @@ class MavlinkTap:
             self.tlog.write(data, stamp)
             for c, s in self.socks.items():
                 addr = self.peer[c]
+                if c == "daemon" and self.enabled[c] and (self.link_lost or self.held):
+                    self.fault_dropped["held_to_daemon" if self.held else "to_daemon"] += 1
+                    continue
                 if self.enabled[c] and addr is not None:
                     try:
                         s.sendto(data, addr)
@@ -425,6 +448,14 @@ class SitlRun:
         self._gcs_links: dict[int, list[VehicleLink]] = {}   # every ground-station link per tap
         self._last_progress = 0.0
         self._daemons_stopped = False
+        # fault injection: the plan's events as they happened, which daemons the plan
+        # killed / froze, and what each vehicle did (mission time, s)
+        self.fault_events: list[dict] = []
+        self.killed: set[int] = set()
+        self.frozen: set[int] = set()
+        self._fault_done: set[tuple[int, str]] = set()
+        self.ap_modes: dict[int, list] = {v: [] for v in self.ids}
+        self.daemon_status: dict[int, list] = {v: [] for v in self.ids}
 
     # -------------------------------------------------------------- messages
     def _on_message(self, msg) -> None:
@@ -438,6 +469,12 @@ class SitlRun:
                                    "duration_s": msg.duration_s, "degree": msg.degree,
                                    "control_points": np.asarray(msg.control_points).tolist()})
             elif isinstance(msg, Status):
+                if self.t_handover is not None and msg.vehicle_id in self.daemon_status:
+                    log_v = self.daemon_status[msg.vehicle_id]
+                    entry = [round(msg.t_s - self.offset_s - self.t_handover, 6),
+                             msg.mode.value, list(msg.neighbour_ids)]
+                    if not log_v or log_v[-1][1:] != entry[1:]:
+                        log_v.append(entry)
                 prev = self.statuses.get(msg.vehicle_id)
                 if msg.last_solve_duration_s > 0 and (
                         prev is None or prev.last_solve_duration_s != msg.last_solve_duration_s):
@@ -450,7 +487,7 @@ class SitlRun:
             return
         for d in self.daemons:
             rc = d.proc.poll()
-            if rc is not None:
+            if rc is not None and d.vehicle_id not in self.killed:   # planned deaths only
                 raise RunError(f"planner daemon {d.vehicle_id} exited with status {rc} during "
                                f"{self.phase}; last lines of {d.log_path}:\n{d.tail()}")
 
@@ -700,7 +737,9 @@ class SitlRun:
         self.radio = RadioDriver(
             RangingRadioModel(cfg.n_robots, cfg.radio, rng=np.random.default_rng([cfg.seed, 9]),
                               line_of_sight=self.fleet.world.line_of_sight),
-            self.bus, self.ids, time_offset_s=self.offset_s)
+            self.bus, self.ids, time_offset_s=self.offset_s,
+            faults=[f for f in cfg.faults if isinstance(f, (RangeDropoutFault, RangeOutlierFault))],
+            fault_time_origin_s=t, fault_rng=np.random.default_rng([cfg.seed, 10]))
         self.clock = ClockPublisher(self.bus, cfg.clock_period_s, time_offset_s=self.offset_s)
         for tap in self.taps:
             tap.enabled["daemon"] = True
@@ -716,14 +755,18 @@ class SitlRun:
         if pacer is not None:
             pacer.reset(fleet.world.time_s)
         steps_per_tick = max(1, round(cfg.clock_period_s / fleet.world.timestep_s))
-        alive = lambda: all(d.proc.poll() is None for d in self.daemons)  # noqa: E731
+        alive = lambda: all(d.proc.poll() is None for d in self.daemons  # noqa: E731
+                            if d.vehicle_id not in self.killed)
         while fleet.world.time_s < t_end - 1e-9:
             t = fleet.world.time_s
             if self.clock.due(t):
+                self._inject_faults(t - self.t_handover)
                 if not cfg.realtime:
                     for tap in self.taps:
                         tap.mark(self.clock.step)
                 msg = self.clock.publish(t)
+                if not cfg.realtime:
+                    self._stand_in_acks(msg)
                 if not cfg.realtime and not self.barrier.wait_all(msg.step, cfg.stall_timeout_s,
                                                                   alive):
                     self._check_daemons()
@@ -734,20 +777,145 @@ class SitlRun:
                                    f"{msg.step} (t = {msg.t_s:.2f} s) within "
                                    f"{cfg.stall_timeout_s:.0f} s of wall time\n{tails}")
                 if not cfg.realtime:
+                    out = self.barrier.released()
                     for tap in self.taps:
-                        tap.wait_daemon(msg.step, t)
+                        if tap.vehicle_id not in out:
+                            tap.wait_daemon(msg.step, t)
             for _ in range(steps_per_tick):
                 self._step()
                 self.radio.sample(fleet.world.time_s, fleet.world.positions_enu_m())
+            self._log_autopilot_modes(fleet.world.time_s - self.t_handover)
             if pacer is not None:
                 pacer.wait(fleet.world.time_s)
             if self.clock.step % 4 == 0:
                 self._check_daemons()
             self._show(fleet.world.time_s)
 
+    # -------------------------------------------------------------- faults
+    def _daemon(self, vid: int) -> DaemonProcess:
+        return next(d for d in self.daemons if d.vehicle_id == vid)
+
+    def _event(self, t_m: float, fault, what: str, **extra) -> None:
+        ev = {"t_s": round(t_m, 6), "fault": fault_spec(fault), "event": what, **extra}
+        self.fault_events.append(ev)
+        log.warning("fault at t = %.2f s: %s (%s)", t_m, what, fault_spec(fault))
+
+    def _inject_faults(self, t_m: float) -> None:
+        """Apply the fault plan's process and link events due at mission time ``t_m`` (called
+        once per clock tick, before the tick's Clock goes out: a daemon is killed or frozen
+        between two of its ticks, after it acknowledged the previous one)."""
+        for k, f in enumerate(self.cfg.faults):
+            if isinstance(f, (RangeDropoutFault, RangeOutlierFault)):
+                continue      # in the radio driver
+            tap = self.taps[f.vehicle - 1]
+            if (k, "start") not in self._fault_done and t_m >= f.at_s - 1e-9:
+                self._fault_done.add((k, "start"))
+                d = self._daemon(f.vehicle)
+                if isinstance(f, KillFault):
+                    self.killed.add(f.vehicle)
+                    self.barrier.release(f.vehicle)
+                    tap.held = True
+                    try:
+                        os.killpg(d.proc.pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
+                    try:
+                        rc = d.proc.wait(5.0)
+                    except subprocess.TimeoutExpired:
+                        rc = None
+                    self._event(t_m, f, "daemon killed (SIGKILL)", vehicle=f.vehicle,
+                                exit_code=rc, last_ack_step=self.barrier.steps().get(f.vehicle))
+                elif isinstance(f, FreezeFault):
+                    self.frozen.add(f.vehicle)
+                    self.barrier.release(f.vehicle)
+                    tap.held = True
+                    os.killpg(d.proc.pid, signal.SIGSTOP)
+                    self._event(t_m, f, "daemon frozen (SIGSTOP)", vehicle=f.vehicle,
+                                last_ack_step=self.barrier.steps().get(f.vehicle))
+                elif isinstance(f, MavlinkLossFault):
+                    tap.link_lost = True
+                    self._event(t_m, f, "MAVLink link lost", vehicle=f.vehicle)
+            if ((k, "start") in self._fault_done and (k, "end") not in self._fault_done
+                    and not isinstance(f, KillFault) and t_m >= f.end_s - 1e-9):
+                self._fault_done.add((k, "end"))
+                if isinstance(f, FreezeFault):
+                    self._thaw(f.vehicle)
+                    self._event(t_m, f, "daemon resumed (SIGCONT)", vehicle=f.vehicle)
+                else:
+                    tap.link_lost = False
+                    self._event(t_m, f, "MAVLink link restored", vehicle=f.vehicle,
+                                dropped=dict(tap.fault_dropped))
+
+    def _thaw(self, vid: int) -> None:
+        if vid not in self.frozen:
+            return
+        self.frozen.discard(vid)
+        self.taps[vid - 1].held = False
+        self.barrier.rejoin(vid)
+        try:
+            os.killpg(self._daemon(vid).proc.pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+
+    def _stand_in_acks(self, clock) -> None:
+        """Lockstep: for each daemon out of the barrier (killed or frozen by the plan),
+        acknowledge ``clock``'s step in its name, naming the same State, twist and Plan as
+        its last own acknowledgement.  The daemons' lockstep sync waits for every
+        neighbour that ever acknowledged (``planner.daemon``, ``_sync_peers``: 30 s of wall
+        time per step); this simulation-only message tells them the step has nothing new
+        from that vehicle, which is what they would see on hardware (no barrier): its last
+        messages, then nothing; they drop it by their own ``safety.neighbour_timeout_s``."""
+        for vid in sorted(self.barrier.released()):
+            last = self.barrier.last_ack(vid)
+            ack = TickAck(vid, clock.step, clock.t_s,
+                          last.state_t_s if last else -1.0, last.twist_t_s if last else -1.0,
+                          last.plan_seq if last else 0)
+            try:
+                self.bus._publish(ack, vid)   # the observer bus has no vehicle id of its own
+            except Exception:  # noqa: BLE001 - counted by the bus; the run goes on
+                log.exception("stand-in acknowledgement for daemon %d failed", vid)
+
+    def _log_autopilot_modes(self, t_m: float) -> None:
+        for k, ap in enumerate(self.fleet.autopilots):
+            log_v = self.ap_modes[k + 1]
+            name = ap.mode.name
+            if not log_v or log_v[-1][1] != name:
+                log_v.append([round(t_m, 6), name])
+
+    def _fault_record(self) -> dict:
+        """faults.json / record["faults"]: the plan, what happened when, what each vehicle
+        did (autopilot flight mode changes, daemon Status mode and neighbour changes, plans
+        published after each fault's start), the radio faults' counts."""
+        with self._lock:
+            plans = [(p["vehicle_id"], p["t_start_s"] - self.t_handover) for p in self.plans]
+            status = {v: list(x) for v, x in self.daemon_status.items()}
+        counts = getattr(self.radio, "fault_counts", []) if hasattr(self, "radio") else []
+        radio_k = [k for k, f in enumerate(self.cfg.faults)
+                   if isinstance(f, (RangeDropoutFault, RangeOutlierFault))]
+        faults = []
+        for k, f in enumerate(self.cfg.faults):
+            entry = {"spec": fault_spec(f), "kind": f.kind,
+                     "params": {n: (list(v) if isinstance(v, tuple) else
+                                    (None if isinstance(v, float) and not math.isfinite(v) else v))
+                                for n, v in asdict(f).items()},
+                     "events": [e for e in self.fault_events if e["fault"] == fault_spec(f)]}
+            if k in radio_k:
+                entry["counts"] = dict(counts[radio_k.index(k)]) if counts else {}
+            else:
+                entry["plans_after_start"] = {
+                    v: sum(1 for pv, ts in plans if pv == v and ts >= f.at_s) for v in self.ids}
+            faults.append(entry)
+        return {"faults": faults, "events": list(self.fault_events),
+                "autopilot_modes": {v: list(x) for v, x in self.ap_modes.items()},
+                "daemon_status": status,
+                "offboard_losses_in_mission": dict(getattr(self, "offboard_losses", {})),
+                "tap_fault_dropped": {t.vehicle_id: dict(t.fault_dropped) for t in self.taps}}
+
     def _stop_daemons(self) -> None:
         self.phase = "stopping daemons"
         self._daemons_stopped = True
+        self.offboard_losses = {k + 1: ap.stats.offboard_losses
+                                for k, ap in enumerate(self.fleet.autopilots)}
         with self._lock:
             self.modes_at_mission_end = {v: st.mode.value for v, st in self.statuses.items()}
         for d in self.daemons:
@@ -786,6 +954,8 @@ class SitlRun:
 
     def _shutdown(self) -> None:
         self._close_gcs()
+        for vid in list(self.frozen):   # a stopped process takes no SIGTERM
+            self._thaw(vid)
         for d in self.daemons:
             if d.proc.poll() is None:
                 try:
@@ -889,6 +1059,7 @@ class SitlRun:
             "modes_at_mission_end": getattr(self, "modes_at_mission_end", {}),
             "wall_s": wall_s, "sim_s": float(tt[-1]), "t_handover_s": float(th),
             "mission_sim_s": cfg.duration_s,
+            "faults": self._fault_record() if cfg.faults else None,
         }
         summary = summarize([record], [cfg.metric])
         table = markdown_table(summary, cfg.n_robots)
@@ -944,6 +1115,9 @@ class SitlRun:
         files.append(str(rec))
         (out / "plans.json").write_text(json.dumps(plans))
         files.append(str(out / "plans.json"))
+        if record.get("faults") is not None:
+            (out / "faults.json").write_text(json.dumps(_jsonable(record["faults"]), indent=1))
+            files.append(str(out / "faults.json"))
         files += [str(t.tlog.path) for t in self.taps]
         return files
 
@@ -1005,6 +1179,11 @@ def register(subparsers) -> None:
                    metavar="CX,CY,CZ,HX,HY,HZ[,YAW]",
                    help="a static box: centre (ENU, m), half extents (m), yaw (rad); "
                         "repeatable; ranges through it get the radio's NLOS bias")
+    p.add_argument("--fault", type=fault_arg, action="append", default=[], metavar="SPEC",
+                   help="inject a fault (repeatable; mission seconds, wire ids): "
+                        "kill:vehicle=V,at=T | freeze:vehicle=V,at=T,for=D | "
+                        "mavlink-loss:vehicle=V,at=T,for=D | range-dropout:at=T,for=D[,pair=I-J] "
+                        "| range-outlier:share=P,bias=B[,at=T,for=D][,pair=I-J] (docs/sitl.md)")
     p.add_argument("--log-level", default="WARNING")
     p.add_argument("--daemon-log-level", default="WARNING")
     p.set_defaults(func=_main)
@@ -1043,7 +1222,7 @@ def _main(args) -> int:
                     seed=args.seed, realtime=args.realtime, out_dir=args.out,
                     configuration=args.configuration, speed=args.speed,
                     daemon_log_level=str(args.daemon_log_level).upper(),
-                    obstacles=tuple(args.obstacle))
+                    obstacles=tuple(args.obstacle), faults=tuple(args.fault))
     sys.stderr.write(f"cg-sim run: {cfg.n_robots} vehicles, {cfg.duration_s:g} s, {cfg.metric}, "
                      f"seed {cfg.seed}, {'real time' if cfg.realtime else 'lockstep'}, "
                      f"output in {cfg.out_dir}\n")
@@ -1065,9 +1244,15 @@ def _main(args) -> int:
         print(f"wrote {f}")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"config": _jsonable(asdict(cfg)), "record": _jsonable(r),
+            json.dump({"config": _jsonable(_config_dict(cfg)), "record": _jsonable(r),
                        "summary": res.summary}, fh, indent=1)
     return 0
+
+
+def _config_dict(cfg: RunConfig) -> dict:
+    d = asdict(cfg)
+    d["faults"] = [fault_spec(f) for f in cfg.faults]
+    return d
 
 
 def _jsonable(obj):
