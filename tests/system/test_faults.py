@@ -259,3 +259,26 @@ def test_an_unplanned_death_in_a_fault_run_is_still_an_error(tmp_path):
     with pytest.raises(RunError, match=r"planner daemon 2 exited with status -9 during mission"):
         run.run()
     assert done
+
+
+def test_the_barrier_waits_for_all_but_the_released_and_again_after_rejoin():
+    from planner.peers import TickAck
+    from sim.clock import TickBarrier
+    b = TickBarrier((1, 2, 3))
+    for v in (1, 2, 3):
+        b.on_message(TickAck(v, 4, 0.2, 0.15, -1.0, 2))
+    b.release(3)                                   # planned kill / freeze
+    for v in (1, 2):
+        b.on_message(TickAck(v, 5, 0.25))
+    assert b.wait_all(5, 0.5)                      # 3 is not waited for
+    b.on_message(TickAck(3, 9, 0.45))              # a stand-in or a stray ack: ignored
+    assert b.last_ack(3) == TickAck(3, 4, 0.2, 0.15, -1.0, 2) and b.steps()[3] == 4
+    b.rejoin(3)
+    for v in (1, 2):
+        b.on_message(TickAck(v, 6, 0.3))
+    assert b.behind(6) == [3] and not b.wait_all(6, 0.2)   # waited for again
+    assert b.stalls == 1
+    b.on_message(TickAck(3, 6, 0.3))
+    assert b.wait_all(6, 0.5)
+    # not released: a dead daemon ends the wait at once (alive() false), counted
+    assert not b.wait_all(7, 5.0, alive=lambda: False) and b.stalls == 2
