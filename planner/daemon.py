@@ -333,11 +333,7 @@ class Daemon:
             while not stop.is_set():
                 t_begin = time.perf_counter()
                 cpu_begin = time.thread_time()
-                try:
-                    self.tick()
-                except Exception:  # the loop must survive a bug in one step; counted
-                    log.exception("daemon tick failed")
-                    self.count("tick.errors")
+                self._tick_counted()
                 self._counters["tick.count"] += 1
                 spent = time.perf_counter() - t_begin
                 self.loop_cpu_s += time.thread_time() - cpu_begin
@@ -354,6 +350,15 @@ class Daemon:
             if ekf_thread is not None:
                 ekf_thread.join(timeout=5.0)
             self.shutdown()
+
+    def _tick_counted(self) -> None:
+        """One tick; the loop must survive a bug in one step, so an exception is logged and
+        counted (``tick.errors``) instead of ending the loop."""
+        try:
+            self.tick()
+        except Exception:
+            log.exception("daemon tick failed")
+            self.count("tick.errors")
 
     # ------------------------------------------------------------------ lockstep
     def _run_lockstep(self, stop: threading.Event) -> None:
@@ -383,11 +388,7 @@ class Daemon:
                     sync(c.step)
                 clock.commit(c.t_s)
                 cpu_begin = time.thread_time()
-                try:
-                    self.tick()
-                except Exception:  # the loop must survive a bug in one step; counted
-                    log.exception("daemon tick failed")
-                    self.count("tick.errors")
+                self._tick_counted()
                 if callable(done):
                     try:
                         done(step=c.step)

@@ -39,40 +39,16 @@ class KillFault:
         return math.inf
 
 
-@dataclass(frozen=True)
-class FreezeFault:
-    vehicle: int
-    at_s: float
-    for_s: float
-    kind = "freeze"
+class _Interval:
+    """A fault active over [at_s, at_s + for_s)."""
 
     @property
     def end_s(self) -> float:
         return self.at_s + self.for_s
 
 
-@dataclass(frozen=True)
-class MavlinkLossFault:
-    vehicle: int
-    at_s: float
-    for_s: float
-    kind = "mavlink-loss"
-
-    @property
-    def end_s(self) -> float:
-        return self.at_s + self.for_s
-
-
-@dataclass(frozen=True)
-class RangeDropoutFault:
-    at_s: float
-    for_s: float
-    pair: tuple[int, int] | None = None      # wire ids (i < j); None: every pair
-    kind = "range-dropout"
-
-    @property
-    def end_s(self) -> float:
-        return self.at_s + self.for_s
+class _RangeInterval(_Interval):
+    """A range fault: active over its interval, on one pair (wire ids) or on all."""
 
     def applies(self, t_s: float, a: int, b: int) -> bool:
         return (self.at_s <= t_s < self.end_s
@@ -80,21 +56,37 @@ class RangeDropoutFault:
 
 
 @dataclass(frozen=True)
-class RangeOutlierFault:
+class FreezeFault(_Interval):
+    vehicle: int
+    at_s: float
+    for_s: float
+    kind = "freeze"
+
+
+@dataclass(frozen=True)
+class MavlinkLossFault(_Interval):
+    vehicle: int
+    at_s: float
+    for_s: float
+    kind = "mavlink-loss"
+
+
+@dataclass(frozen=True)
+class RangeDropoutFault(_RangeInterval):
+    at_s: float
+    for_s: float
+    pair: tuple[int, int] | None = None      # wire ids (i < j); None: every pair
+    kind = "range-dropout"
+
+
+@dataclass(frozen=True)
+class RangeOutlierFault(_RangeInterval):
     share: float
     bias_m: float
     at_s: float = 0.0
     for_s: float = math.inf
     pair: tuple[int, int] | None = None
     kind = "range-outlier"
-
-    @property
-    def end_s(self) -> float:
-        return self.at_s + self.for_s
-
-    def applies(self, t_s: float, a: int, b: int) -> bool:
-        return (self.at_s <= t_s < self.end_s
-                and (self.pair is None or self.pair == (min(a, b), max(a, b))))
 
 
 Fault = KillFault | FreezeFault | MavlinkLossFault | RangeDropoutFault | RangeOutlierFault
