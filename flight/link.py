@@ -948,12 +948,7 @@ class VehicleLink:
         -------
         (mode result, arm result)
         """
-        if streamer.link is not self:
-            raise ValueError("engage_offboard: the streamer belongs to another link")
-        flavour = self.autopilot
-        mode = protocol.EXTERNAL_CONTROL_MODE.get(flavour)
-        if mode is None:
-            raise ValueError("engage_offboard: autopilot flavour unknown; call wait_heartbeat()")
+        flavour, mode = _external_control_mode(self, streamer, "engage_offboard")
         cfg = self.config
         # zero velocity while PX4 warms up and both commands are answered (worst case: every
         # attempt times out), plus one deadline for the planner to take over
@@ -1543,6 +1538,19 @@ class TickedCommand:
         return result
 
 
+def _external_control_mode(link: "VehicleLink", streamer: "SetpointStreamer",
+                           who: str) -> tuple[Autopilot, str]:
+    """(autopilot flavour, its external-control mode name) for an engagement; raises
+    ValueError if the streamer is another link's or the flavour is not known yet."""
+    if streamer.link is not link:
+        raise ValueError(f"{who}: the streamer belongs to another link")
+    flavour = link.autopilot
+    mode = protocol.EXTERNAL_CONTROL_MODE.get(flavour)
+    if mode is None:
+        raise ValueError(f"{who}: autopilot flavour unknown; call wait_heartbeat()")
+    return flavour, mode
+
+
 class TickedOffboardEngagement:
     """:meth:`VehicleLink.engage_offboard` driven by ticks (see :class:`TickedCommand`): the
     PX4 order (stream for ``offboard_warmup_s`` of link-clock time, OFFBOARD, arm), one
@@ -1550,12 +1558,7 @@ class TickedOffboardEngagement:
     """
 
     def __init__(self, link: VehicleLink, streamer: SetpointStreamer) -> None:
-        if streamer.link is not link:
-            raise ValueError("engagement: the streamer belongs to another link")
-        flavour = link.autopilot
-        mode = protocol.EXTERNAL_CONTROL_MODE.get(flavour)
-        if mode is None:
-            raise ValueError("engagement: autopilot flavour unknown; call wait_heartbeat()")
+        flavour, mode = _external_control_mode(link, streamer, "engagement")
         if flavour is Autopilot.PX4 and not streamer.config.tick_driven:
             raise ValueError("engagement: PX4 needs a tick-driven streamer here")
         cfg = link.config

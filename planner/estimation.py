@@ -353,11 +353,7 @@ def is_spd(P: np.ndarray) -> bool:
     scale = max(1.0, float(np.max(np.abs(P))))
     if np.max(np.abs(P - P.T)) > 1e-9 * scale:
         return False
-    try:
-        np.linalg.cholesky(P)
-    except np.linalg.LinAlgError:
-        return False
-    return True
+    return _chol_ok(P)
 
 
 def _gain(PHt: np.ndarray, S: np.ndarray) -> np.ndarray:
