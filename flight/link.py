@@ -58,6 +58,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "LinkConfig",
+    "TelemetryLimits",
     "VehicleLink",
     "VehicleInfo",
     "CommandStatus",
@@ -176,6 +177,59 @@ class CommandError(FlightError):
 
 # --- configuration -------------------------------------------------------------------------
 @dataclass(frozen=True)
+class TelemetryLimits:
+    """What a multirotor's telemetry can physically say; a finite value outside is refused
+    and counted (``implausible``) like a non-finite one, and never reaches the estimator.
+
+    These are bounds of physics and of the sensors, not of any flight envelope: a CRC-valid
+    frame on an unsigned link can carry any float, and 1e38 m/s is not a measurement.
+
+    Attributes
+    ----------
+    max_speed_m_s : float
+        Largest velocity norm accepted (100 m/s: beyond the fastest racing multirotors).
+    max_angular_rate_rad_s : float
+        Largest body or yaw-angle rate accepted (35 rad/s: the 2000 deg/s full scale of the
+        usual MEMS gyros; the derived yaw-angle rate, which grows without bound near pitch
+        +-90 deg, is held to the same bound).
+    home_amsl_m : (low, high)
+        Accepted home altitude above mean sea level (GLOBAL_POSITION_INT alt - relative_alt):
+        from below the Dead Sea shore to far above any airfield.
+    angle_slack_rad : float
+        ATTITUDE angles may exceed their MAVLink ranges (roll, yaw in [-pi, pi], pitch in
+        [-pi/2, pi/2]) by this much: float32 rounding of pi.
+    """
+
+    max_speed_m_s: float = 100.0
+    max_angular_rate_rad_s: float = 35.0
+    home_amsl_m: tuple[float, float] = (-1000.0, 10000.0)
+    angle_slack_rad: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("max_speed_m_s", "max_angular_rate_rad_s", "angle_slack_rad"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v}")
+        lo, hi = self.home_amsl_m
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"home_amsl_m must be finite with low < high, got {self.home_amsl_m}")
+
+    def attitude_ok(self, roll_rad: float, pitch_rad: float, yaw_rad: float) -> bool:
+        e = self.angle_slack_rad
+        return (abs(roll_rad) <= math.pi + e and abs(pitch_rad) <= math.pi / 2 + e
+                and abs(yaw_rad) <= math.pi + e)
+
+    def rate_ok(self, *rates_rad_s: float) -> bool:
+        return all(abs(r) <= self.max_angular_rate_rad_s for r in rates_rad_s)
+
+    def speed_ok(self, v_m_s) -> bool:
+        return math.sqrt(sum(float(x) * float(x) for x in v_m_s)) <= self.max_speed_m_s
+
+    def home_ok(self, amsl_m: float) -> bool:
+        return self.home_amsl_m[0] <= amsl_m <= self.home_amsl_m[1]
+
+
+@dataclass(frozen=True)
 class LinkConfig:
     """How to reach one vehicle.
 
@@ -209,6 +263,8 @@ class LinkConfig:
         Record everything sent and received to this .tlog.
     signing : SigningConfig or None
         MAVLink 2 signing; None (default) sends and accepts unsigned packets.
+    limits : TelemetryLimits
+        Plausibility bounds of received telemetry.
     """
 
     connection: str = f"udpin:127.0.0.1:{protocol.PX4_SITL_ONBOARD_PORT_BASE}"
@@ -224,9 +280,12 @@ class LinkConfig:
     telemetry_rates_hz: tuple[tuple[int, float], ...] = DEFAULT_TELEMETRY_RATES_HZ
     tlog_path: Path | None = None
     signing: SigningConfig | None = None
+    limits: TelemetryLimits = TelemetryLimits()
 
     def __post_init__(self) -> None:
         parse_connection_string(self.connection)
+        if not isinstance(self.limits, TelemetryLimits):
+            raise ValueError(f"limits must be a TelemetryLimits, got {type(self.limits).__name__}")
         for name in ("target_system", "source_component"):
             v = getattr(self, name)
             if not 1 <= int(v) <= 255:
@@ -342,6 +401,7 @@ RX_REJECT_REASONS = (
     "unknown_message",        # a message id the dialect lacks: pymavlink checks neither its
                               # CRC nor its signature, so it is never handled nor recorded
     "non_finite",             # NaN/inf in a telemetry field we use, or in a value derived from it
+    "implausible",            # a finite value outside TelemetryLimits (1e38 m/s, a 90 rad/s yaw rate)
     "bad_value",              # ODOMETRY with an unusable quaternion or an unsupported frame
     "other_component",        # from the vehicle's system but not its autopilot component
     "not_vehicle_heartbeat",  # a heartbeat of the vehicle's system that is not an autopilot's
@@ -677,7 +737,11 @@ class VehicleLink:
                 except ValueError:
                     self._landed.set(LandedState.UNDEFINED, now)
             elif mtype == "GLOBAL_POSITION_INT":
-                self._home_amsl_m.set((msg.alt - msg.relative_alt) / 1000.0, now)
+                home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
+                if self.config.limits.home_ok(home_amsl_m):
+                    self._home_amsl_m.set(home_amsl_m, now)
+                else:
+                    self._reject("implausible", f"GLOBAL_POSITION_INT home {home_amsl_m:.1f} m AMSL")
             self._cond.notify_all()
 
     def _on_heartbeat(self, msg, comp: int, now: float) -> None:
@@ -702,9 +766,18 @@ class VehicleLink:
         if not _finite(msg.roll, msg.pitch, msg.yaw, msg.pitchspeed, msg.yawspeed):
             self._reject("non_finite", "ATTITUDE")
             return
+        limits = self.config.limits
+        if not (limits.attitude_ok(msg.roll, msg.pitch, msg.yaw)
+                and limits.rate_ok(msg.pitchspeed, msg.yawspeed)):
+            self._reject("implausible", f"ATTITUDE angles ({msg.roll:.3g}, {msg.pitch:.3g}, "
+                         f"{msg.yaw:.3g}) rad, rates ({msg.pitchspeed:.3g}, {msg.yawspeed:.3g}) rad/s")
+            return
         psi_dot_ned = frames.euler_yaw_rate(msg.roll, msg.pitch, msg.pitchspeed, msg.yawspeed)
         if not math.isfinite(psi_dot_ned):
             self._reject("non_finite", "ATTITUDE: yaw-angle rate at pitch +-90 deg")
+            return
+        if not limits.rate_ok(psi_dot_ned):
+            self._reject("implausible", f"ATTITUDE: yaw-angle rate {psi_dot_ned:.3g} rad/s")
             return
         self._attitude.set(Attitude(float(msg.roll), float(msg.pitch), float(msg.yaw)), now)
         self._yaw_rate.set(-psi_dot_ned, now)
@@ -713,6 +786,9 @@ class VehicleLink:
         v = tuple(float(x) for x in v_flu)
         if not _finite(*v):  # finite inputs can still overflow
             self._reject("non_finite", f"{source}: velocity overflows")
+            return
+        if not self.config.limits.speed_ok(v):
+            self._reject("implausible", f"{source}: speed {math.hypot(*v):.3g} m/s")
             return
         self._vel.set(v, now)
 

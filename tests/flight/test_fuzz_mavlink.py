@@ -6,10 +6,11 @@ with NaN/inf fields, and frames of other systems and components, while the scrip
 keeps streaming genuine telemetry.  Properties, checked after every hypothesis example:
 
 * no exception escapes (no ``handler_error`` / ``parser_error``; the receive thread lives);
-* the link's telemetry stays finite and the genuine stream keeps it fresh;
+* the link's telemetry stays finite and within its plausibility bounds
+  (``flight.link.TelemetryLimits``), and the genuine stream keeps it fresh;
 * every datagram is accounted for: decoded packets, ``bad_packets`` or a rejection reason;
-  the cases whose outcome is known in advance (non-finite fields, other systems, a partial
-  frame at a datagram's end) are counted exactly under their reason.
+  the cases whose outcome is known in advance (non-finite or implausible fields, other
+  systems, a partial frame at a datagram's end) are counted exactly under their reason.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from flight import protocol
-from flight.link import RX_REJECT_REASONS
+from flight.link import RX_REJECT_REASONS, TelemetryLimits
 from flight.protocol import mavlink2
 from flight.signing import SigningConfig, install_signing, signing_timestamp_now, write_key
 
@@ -90,11 +91,51 @@ def nonfinite_telemetry(draw) -> bytes:
     return msg.pack(mav)
 
 
+LIMITS = TelemetryLimits()
+
+
+def implausible_telemetry(draw) -> bytes:
+    """A valid (CRC-correct) frame of the vehicle whose fields are finite but outside
+    :class:`TelemetryLimits`: a speed, a body rate, an angle or a home altitude."""
+    kind = draw(st.sampled_from(["speed_lpos", "speed_odom", "rate", "angle", "home"]))
+    mav = _codec(1, 1)
+    big = draw(st.floats(1.01, 1e30))
+    sign = draw(st.sampled_from([-1.0, 1.0]))
+    if kind == "speed_lpos":
+        v = [0.0, 0.0, 0.0]
+        v[draw(st.integers(0, 2))] = sign * big * LIMITS.max_speed_m_s
+        msg = mavlink2.MAVLink_local_position_ned_message(1000, 0.0, 0.0, -1.0, *v)
+    elif kind == "speed_odom":
+        v = [0.0, 0.0, 0.0]
+        v[draw(st.integers(0, 2))] = sign * big * LIMITS.max_speed_m_s
+        msg = mavlink2.MAVLink_odometry_message(
+            1000, protocol.FRAME_LOCAL_NED, protocol.FRAME_BODY_FRD, 0, 0, 0, [1, 0, 0, 0], *v,
+            0, 0, 0, [math.nan] * 21, [math.nan] * 21)
+    elif kind == "rate":
+        vals = [0.1, 0.05, 0.3, 0.0, 0.0, 0.2]          # roll pitch yaw p q r
+        vals[draw(st.sampled_from([4, 5]))] = sign * big * LIMITS.max_angular_rate_rad_s
+        msg = mavlink2.MAVLink_attitude_message(1000, *vals)
+    elif kind == "angle":
+        vals = [0.1, 0.05, 0.3, 0.0, 0.0, 0.2]
+        axis = draw(st.sampled_from([0, 1, 2]))
+        bound = math.pi / 2 if axis == 1 else math.pi
+        vals[axis] = sign * (bound + 0.01 + draw(st.floats(0.0, 1e6)))
+        msg = mavlink2.MAVLink_attitude_message(1000, *vals)
+    else:
+        lo, hi = LIMITS.home_amsl_m
+        home_m = draw(st.sampled_from([lo - 1.0, hi + 1.0]))
+        # alt - relative_alt is the home altitude (mm); int32 fields
+        rel_mm = 5000
+        msg = mavlink2.MAVLink_global_position_int_message(
+            1000, 0, 0, int(home_m * 1000) + rel_mm, rel_mm, 0, 0, 0, 0)
+    return msg.pack(mav)
+
+
 @st.composite
 def hostile(draw):
     """(datagram, expected exact counter deltas) for one hostile datagram."""
-    kind = draw(st.sampled_from(["random", "oversized", "crc_valid", "nonfinite", "mutated",
-                                 "other_system", "poison", "burst"]))
+    kind = draw(st.sampled_from(["random", "oversized", "crc_valid", "nonfinite", "implausible",
+                                 "mutated", "other_system", "poison", "burst"]))
     expect: dict[str, int] = {}
     if kind == "random":
         data = draw(st.binary(min_size=1, max_size=600))
@@ -109,6 +150,9 @@ def hostile(draw):
     elif kind == "nonfinite":
         data = nonfinite_telemetry(draw)
         expect["non_finite"] = 1
+    elif kind == "implausible":
+        data = implausible_telemetry(draw)
+        expect["implausible"] = 1
     elif kind == "mutated":
         genuine = bytearray(nonfinite_telemetry(draw) if draw(st.booleans()) else
                             mavlink2.MAVLink_attitude_message(1, 0.1, 0.1, 0.1, 0, 0, 0)
@@ -160,15 +204,20 @@ def _counts(link) -> dict[str, int]:
 
 
 def _telemetry_is_finite(snap) -> bool:
+    """Finite, and within the plausibility bounds the link promises."""
     vals = []
+    ok = True
     if snap.vel_body_flu_m_s.value is not None:
         vals += list(snap.vel_body_flu_m_s.value)
+        ok = ok and math.hypot(*snap.vel_body_flu_m_s.value) <= LIMITS.max_speed_m_s
     if snap.yaw_rate_flu_rad_s.value is not None:
         vals.append(snap.yaw_rate_flu_rad_s.value)
+        ok = ok and abs(snap.yaw_rate_flu_rad_s.value) <= LIMITS.max_angular_rate_rad_s
     if snap.attitude.value is not None:
         a = snap.attitude.value
         vals += [a.roll_rad, a.pitch_rad, a.yaw_ned_rad]
-    return all(math.isfinite(v) for v in vals)
+        ok = ok and LIMITS.attitude_ok(a.roll_rad, a.pitch_rad, a.yaw_ned_rad)
+    return ok and all(math.isfinite(v) for v in vals)
 
 
 class Attacker:
@@ -240,14 +289,16 @@ def _run_fuzz(link, veh, key: bytes | None) -> None:
         if signed:
             # nothing the stranger sends is signed: refused by the signature check, counted
             # there, and never seen by the telemetry handlers
-            assert delta.get("non_finite", 0) == 0
+            assert delta.get("non_finite", 0) == 0 and delta.get("implausible", 0) == 0
             assert delta["signing_rejected"] >= sum(
-                e.get("non_finite", 0) + e.get("ignored_other_system", 0) for _, e in batch)
+                e.get("non_finite", 0) + e.get("implausible", 0)
+                + e.get("ignored_other_system", 0) for _, e in batch)
         else:
             # CRC-valid random frames of the vehicle may add their own non-finite
             # rejections; the ones we planted are all counted
-            want = sum(e.get("non_finite", 0) for _, e in batch)
-            assert delta.get("non_finite", 0) >= want, (delta, want)
+            for reason in ("non_finite", "implausible"):
+                want = sum(e.get(reason, 0) for _, e in batch)
+                assert delta.get(reason, 0) >= want, (reason, delta, want)
             assert others >= sum(e.get("ignored_other_system", 0) for _, e in batch)
         assert delta["ignored_other_system"] == others + 1   # exactly, plus the sentinel
         want_truncated = sum(e.get("truncated_datagram", 0) for _, e in batch)
@@ -366,6 +417,45 @@ def test_other_components_and_non_autopilot_heartbeats_are_counted(make_pair):
     assert rejected["other_component"] >= 1 and rejected["not_vehicle_heartbeat"] >= 1
     assert link.telemetry().attitude.value is None     # the other component's attitude
     assert link.telemetry().armed.value is False       # the GCS heartbeat's "armed" bit
+
+
+def test_plausibility_bounds_are_where_the_limits_say(make_pair):
+    """Just inside each bound is accepted, just outside refused (counted, value kept)."""
+    link, veh = make_pair(vehicle=dict(send_telemetry=False))
+    link.wait_heartbeat(2.0)
+    attacker = Attacker(link)
+    vmax, wmax = LIMITS.max_speed_m_s, LIMITS.max_angular_rate_rad_s
+    mav = _codec(1, 1)
+    try:
+        attacker.send(mavlink2.MAVLink_attitude_message(1, 0.0, 0.0, 0.0, 0, 0, 0).pack(mav))
+        attacker.sync()
+        # a speed of 0.99 vmax split over two axes, then 1.01 vmax on one
+        inside = 0.99 * vmax / math.sqrt(2.0)
+        attacker.send(mavlink2.MAVLink_local_position_ned_message(
+            2, 0, 0, -1, inside, inside, 0).pack(mav))
+        attacker.sync()
+        assert math.hypot(*link.telemetry().vel_body_flu_m_s.value) == pytest.approx(0.99 * vmax)
+        attacker.send(mavlink2.MAVLink_local_position_ned_message(
+            3, 0, 0, -1, 1.01 * vmax, 0, 0).pack(mav))
+        attacker.sync()
+        assert link.stats().rejected.get("implausible", 0) == 1
+        assert math.hypot(*link.telemetry().vel_body_flu_m_s.value) == pytest.approx(0.99 * vmax)
+        # yaw rate: 0.99 wmax accepted (level: the yaw-angle rate is the body rate), 1.01 refused
+        attacker.send(mavlink2.MAVLink_attitude_message(4, 0, 0, 0.5, 0, 0, 0.99 * wmax).pack(mav))
+        attacker.sync()
+        assert abs(link.telemetry().yaw_rate_flu_rad_s.value) == pytest.approx(0.99 * wmax, rel=1e-6)
+        attacker.send(mavlink2.MAVLink_attitude_message(5, 0, 0, 0.5, 0, 0, 1.01 * wmax).pack(mav))
+        attacker.sync()
+        assert link.stats().rejected.get("implausible", 0) == 2
+        # the float32 rounding of pi is an accepted yaw; pi + 0.01 is not
+        attacker.send(mavlink2.MAVLink_attitude_message(6, 0, 0, math.pi, 0, 0, 0).pack(mav))
+        attacker.sync()
+        assert link.telemetry().attitude.value.yaw_ned_rad == pytest.approx(math.pi, abs=1e-6)
+        attacker.send(mavlink2.MAVLink_attitude_message(7, 0, 0, math.pi + 0.01, 0, 0, 0).pack(mav))
+        attacker.sync()
+        assert link.stats().rejected.get("implausible", 0) == 3
+    finally:
+        attacker.close()
 
 
 def test_stream_links_free_what_they_have_parsed():
