@@ -492,16 +492,23 @@ def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of
 
 def _constraint_block(own_cols, nbr_cols, h, cfg, clearance):
     """Collision and connectivity constraints to one neighbour, one per sample (>= 0 when
-    satisfied): ``d - (yl + L h / 4)`` and ``keep_within - d``.
+    satisfied): ``d - (yl + L h / 4)`` and ``max(keep_within, d0 - v_sep t_s) - d``.
 
     Per-sample rows keep the Hessian of the Lagrangian sparse (an aggregated soft minimum
     couples every sample with every other one).  Sample 0 is the present, which no decision
     can change, so it is left out (otherwise robots found too close would make every
-    problem infeasible).
+    problem infeasible).  For the same reason a tree edge found longer than keep_within at
+    the planning instant (``d0``: sample 0, parameters only) must shrink at
+    ``separation_speed_m_s`` until it is within, and never grow: ``keep_within - d`` alone
+    asked a 6.9 m edge to be at 5 m h/2 later, the problem was infeasible, and the retry
+    without tree edges let robots fly off (docs/results.md, Table III).
     """
-    d = _distance(own_cols, nbr_cols)[1:]
+    d_all = _distance(own_cols, nbr_cols)
+    d = d_all[1:]
     required = cfg.collision_m + clearance + cfg.max_closing_speed_m_s * h / 4.0
-    return [d - required, cfg.keep_within_m - d]
+    t_s = ca.DM(0.5 * np.arange(1, d_all.shape[0])) * h
+    allowed = ca.fmax(cfg.keep_within_m, d_all[0] - cfg.separation_speed_m_s * t_s)
+    return [d - required, allowed - d]
 
 
 @lru_cache(maxsize=32)
