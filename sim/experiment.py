@@ -173,6 +173,7 @@ def _task(args):
             "min_distance_m": float(dist.min()), "min_rigidity_eigenvalue": float(rig.min()),
             "plan_wall_s": plan_s,
             "guard": dict(planned.guard_events) if planned else {},
+            "connectivity": dict(planned.connectivity) if planned else {},
         })
         if mi == 0:
             series = {"true": true, "x_hat": rep.x_hat, "lambda_max_p_t": rep.lambda_max_p_t,

@@ -95,6 +95,9 @@ class PlannedEpisode:
     solve_times_s: list[float]
     solve_status: dict[str, int]
     guard_events: dict[str, int] = field(default_factory=dict)
+    # solves that had to drop their tree edges ("connectivity relaxed"), replanning instants
+    # a robot skipped for want of a neighbour in range, robot-steps beyond Du of everyone
+    connectivity: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -146,7 +149,7 @@ def _central_update(ekf: CentralizedEKF, ranges):
 
 
 def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
-                 cfg: EpisodeConfig) -> PlannedEpisode:
+                 cfg: EpisodeConfig, diagnostics: dict | None = None) -> PlannedEpisode:
     """Fly the closed loop: EKF + replanning with ``metric`` (one of :data:`METRICS`).
 
     ``random`` executes the initial plans with the sensing graph taken as fully connected
@@ -186,10 +189,28 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
     true[0] = q
     solve_times, status = [], {}
     guard_events = {"trips": 0, "brake_steps": 0, "guard_replans": 0}
+    conn = {"relaxed_solves": 0, "no_neighbour_skips": 0, "isolated_robot_steps": 0}
+    diag = diagnostics
+    if diag is not None:
+        diag.update(solves=[], trees=[], x_hat=np.zeros((k_steps + 1, n - 1, KAPPA)),
+                    brake=np.zeros((k_steps, n), dtype=bool))
+
+    def estimates():
+        if central:
+            return ekf.x_hat.copy()
+        return np.stack([filters[i].x_hat_i for i in range(1, n)])
+
+    def note(t, robot, parent, tree_nbrs, res):
+        if diag is not None:
+            diag["solves"].append({"t": t, "robot": robot, "parent": parent.get(robot),
+                                   "tree": tree_nbrs, "status": res.status.value,
+                                   "kept_previous": res.kept_previous, "message": res.message,
+                                   "solve_s": res.solve_time_s})
 
     def record(res):
         solve_times.append(res.solve_time_s)
         status[res.status.value] = status.get(res.status.value, 0) + 1
+        conn["relaxed_solves"] += "connectivity relaxed" in res.message
 
     def replan(robots, t, horizon, first):
         if central:
@@ -204,6 +225,9 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
                                             initial=[plans[i] for i in range(n)] if first else None,
                                             warm=not first, clearance=clear)
             record(res)
+            if diag is not None:
+                diag["trees"].append((t, dict(parent)))
+                note(t, "all", parent, sorted(parent.items()), res)
             if all_plans is not None:
                 plans.update({i: all_plans[i] for i in range(n)})
             for i in range(n):
@@ -212,22 +236,32 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
         poses0 = np.vstack([np.zeros(KAPPA)] + [filters[i].x_hat_i for i in range(1, n)])
         priors = {i: filters[i].info_z() for i in range(1, n)}
         parent = op.spanning_tree(poses0[:, :3], cfg.d_up_m)
+        if diag is not None:
+            diag["trees"].append((t, dict(parent)))
         # one asynchronous (Gauss-Seidel) pass: each robot plans with the latest plans of
         # its neighbours, as staggered replanning on vehicles would
         for i in robots:
             view = op.local_view(i, poses0, plans, inv, parent, priors, cfg.d_up_m,
                                  guard_band_m=band)
             if not view:
+                conn["no_neighbour_skips"] += 1
+                if diag is not None:    # nobody within range: the plan in force stays
+                    diag["solves"].append({"t": t, "robot": i, "parent": parent.get(i),
+                                           "tree": [], "status": "no_neighbour",
+                                           "kept_previous": True, "message": "", "solve_s": 0.0})
                 continue
             res = planners[i].solve(t, horizon, poses0[i], priors.get(i), view,
                                     initial=plans[i] if first else None, warm=not first)
             record(res)
+            note(t, i, parent, [nb.vehicle_id for nb in view if nb.tree_edge], res)
             if res.plan is not None:
                 plans[i] = res.plan
             monitors[i].plan_replaced(t)
 
     replan_every = max(1, int(round(cfg.replan_period_s / ts)))
     last_ranges: dict = {}
+    if diag is not None:
+        diag["x_hat"][0] = estimates()
     for k in range(k_steps):
         t = k * ts
         horizon = cfg.tf_s - t
@@ -248,6 +282,8 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
             if a.brake:            # even a fresh plan waits for the range to clear
                 u[i] = 0.0
                 guard_events["brake_steps"] += 1
+                if diag is not None:
+                    diag["brake"][k, i] = True
         inputs[k] = u
         q = propagate_global(q, u[None], ts)[1]
         true[k + 1] = q
@@ -258,8 +294,13 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
             _central_update(ekf, ranges)
         else:
             _step_filters(filters, u, ranges)
+        if diag is not None:
+            diag["x_hat"][k + 1] = estimates()
     guard_events["trips"] = sum(m.n_trips for m in monitors.values())
-    return PlannedEpisode(metric, inputs, true, solve_times, status, guard_events)
+    d = np.linalg.norm(true[:, :, None, :3] - true[:, None, :, :3], axis=-1)
+    d[:, np.arange(n), np.arange(n)] = np.inf
+    conn["isolated_robot_steps"] = int(np.sum(d.min(axis=2) > cfg.d_up_m))
+    return PlannedEpisode(metric, inputs, true, solve_times, status, guard_events, conn)
 
 
 def replay(q0, inputs, x0_hat, rng, cfg: EpisodeConfig, fully_connected: bool,
