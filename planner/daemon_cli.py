@@ -11,6 +11,7 @@ This is the edge of the planner: it may import ``flight`` (pymavlink) and ``plan
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import signal
@@ -29,7 +30,10 @@ from flight.link import (LOCKSTEP_MARKER_NAME, CommandError, FlightError, LinkCo
 from flight.protocol import mavlink2
 from planner.config import SwarmConfig, load_swarm_config
 from planner.daemon import Daemon
+from planner.fault_injection import (FaultySolverWorker, SolverFaultSpec, ZenohFaultSpec,
+                                     daemon_fault_spec, parse_daemon_fault, with_counters)
 from planner.peers import Kind, PeerBus, zenoh_config
+from planner.peers.faulty import FaultyPeerBus
 from planner.peers.wire import Health
 from planner.ports import LockstepClock, VehicleTelemetry, WallClock
 
@@ -187,8 +191,17 @@ def cmd_run(args) -> int:
             streamer = SetpointStreamer(link, StreamerConfig(rate_hz=cfg.daemon.setpoint_rate_hz,
                                                              tick_driven=lockstep))
             adapter = FlightLinkAdapter(link, streamer, lockstep=lockstep, monitor=monitor)
+            faults = list(args.test_fault or ())
+            zenoh_faults = [f for f in faults if isinstance(f, ZenohFaultSpec)]
+            solver_faults = [f for f in faults if isinstance(f, SolverFaultSpec)]
+            daemon_bus = FaultyPeerBus(bus, zenoh_faults, clock, vid) if zenoh_faults else bus
             daemon = Daemon(vid, cfg, link=adapter,
-                            bus=bus, ranges=bus, clock=clock, lockstep=lockstep)
+                            bus=daemon_bus, ranges=bus, clock=clock, lockstep=lockstep)
+            if solver_faults:      # test only: the worker is replaced before it starts
+                daemon.worker = FaultySolverWorker(daemon.planner, clock, solver_faults)
+                with_counters(daemon, daemon.worker.counters)
+            if faults:
+                log.warning("test faults injected: %s", ", ".join(map(daemon_fault_spec, faults)))
             log.info("daemon %d of swarm %s: mavlink %s", vid, args.swarm, link_cfg.connection)
             cpu0 = time.process_time()
             wall0 = time.monotonic()
@@ -310,6 +323,13 @@ def register(subparsers) -> None:
     p.add_argument("--stats-out", help="write counters, plan publication/use times and CPU "
                    "time as JSON at exit (benchmarks)")
     p.add_argument("--log-level", default="INFO")
+    p.add_argument("--test-fault", type=_test_fault_arg, action="append", default=[],
+                   metavar="SPEC",
+                   help="TEST ONLY (cg-sim run --fault): misbehave on purpose; repeatable: "
+                        "zenoh-drop:share=P,keys=plan|state|twist|status[,at=T,for=D,seed=S] | "
+                        "zenoh-delay:delay=S[,share=P],keys=K[,...] | zenoh-reorder:share=P,"
+                        "keys=K[,...] | solver-slow:delay=S[,at=T,for=D] | "
+                        "solver-fail[:at=T,for=D] (planner.fault_injection)")
     _add_zenoh(p)
     p.set_defaults(func=_with_logging(cmd_run))
     s = subparsers.add_parser("status", help="live table of a swarm's vehicles")
@@ -320,6 +340,13 @@ def register(subparsers) -> None:
     s.add_argument("--log-level", default="WARNING")
     _add_zenoh(s)
     s.set_defaults(func=_with_logging(cmd_status))
+
+
+def _test_fault_arg(text: str):
+    try:
+        return parse_daemon_fault(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _with_logging(fn):

@@ -12,9 +12,27 @@ SPEC grammar, one fault per ``--fault`` (repeatable)::
     range-outlier:share=P,bias=B[,at=T,for=D][,pair=I-J]
                                          each range (of pair I-J) in [T, T + D) (default: the
                                          whole mission) gets +B metres with probability P
+    zenoh-drop:share=P,keys=K[|K..][,vehicle=V][,at=T,for=D]
+                                         daemon V (default: every daemon) does not put a
+                                         share P of its messages on keys K (plan, state,
+                                         twist, status) on Zenoh in [T, T + D)
+    zenoh-delay:delay=S[,share=P],keys=K[,vehicle=V][,at=T,for=D]
+                                         ... puts them S simulated seconds late (default P 1)
+    zenoh-reorder:share=P,keys=K[,vehicle=V][,at=T,for=D]
+                                         ... puts them right after the next one on the key
+    solver-slow:vehicle=V,delay=S[,at=T,for=D]
+                                         the result of a solve daemon V starts in [T, T + D)
+                                         reaches it S simulated seconds after the start
+    solver-fail:vehicle=V[,at=T,for=D]   every solve daemon V starts in [T, T + D) fails
+    clock-jump:at=T,by=S                 the simulation clock (the Clock messages the
+                                         daemons follow, and the radio's range stamps)
+                                         jumps by S seconds (forward S > 0, backward S < 0)
 
 Times are simulated seconds since the hand-over (daemon time 0), vehicles are wire ids
-(1 = leader).  Parsed into frozen dataclasses; a bad SPEC is an ``argparse`` error.
+(1 = leader); ``for`` omitted: to the mission's end.  Parsed into frozen dataclasses; a bad
+SPEC is an ``argparse`` error.  The Zenoh and solver faults act inside the daemons (the
+runner passes each daemon its share as ``cg-planner run --test-fault SPEC``, see
+:mod:`planner.fault_injection`); they and clock jumps need a lockstep run.
 """
 
 from __future__ import annotations
@@ -23,9 +41,13 @@ import argparse
 import math
 from dataclasses import dataclass
 
+from planner.fault_injection import (SolverFaultSpec, ZenohFaultSpec, number as _number,
+                                     parse_keys, split_spec)
+
 __all__ = ["KillFault", "FreezeFault", "MavlinkLossFault", "RangeDropoutFault",
-           "RangeOutlierFault", "Fault", "parse_fault", "fault_arg", "check_faults",
-           "fault_spec"]
+           "RangeOutlierFault", "ZenohFault", "SolverFault", "ClockJumpFault", "Fault",
+           "DAEMON_SIDE", "parse_fault", "fault_arg", "check_faults", "fault_spec",
+           "daemon_spec"]
 
 
 @dataclass(frozen=True)
@@ -89,7 +111,54 @@ class RangeOutlierFault(_RangeInterval):
     kind = "range-outlier"
 
 
-Fault = KillFault | FreezeFault | MavlinkLossFault | RangeDropoutFault | RangeOutlierFault
+@dataclass(frozen=True)
+class ZenohFault(_Interval):
+    """What daemon ``vehicle`` (None: every daemon) publishes on ``keys`` in the window is
+    dropped / delayed / reordered (in its publish path: planner.peers.faulty)."""
+    action: str                      # drop | delay | reorder
+    keys: tuple[str, ...]
+    share: float
+    delay_s: float = 0.0
+    vehicle: int | None = None
+    at_s: float = 0.0
+    for_s: float = math.inf
+
+    @property
+    def kind(self) -> str:
+        return f"zenoh-{self.action}"
+
+
+@dataclass(frozen=True)
+class SolverFault(_Interval):
+    """Daemon ``vehicle``'s solves started in the window are late by ``delay_s`` (slow) or
+    fail (planner.fault_injection.FaultySolverWorker)."""
+    action: str                      # slow | fail
+    vehicle: int
+    delay_s: float = 0.0
+    at_s: float = 0.0
+    for_s: float = math.inf
+
+    @property
+    def kind(self) -> str:
+        return f"solver-{self.action}"
+
+
+@dataclass(frozen=True)
+class ClockJumpFault:
+    """From ``at_s`` on, the simulation clock the daemons see is ``by_s`` ahead (or behind)."""
+    at_s: float
+    by_s: float
+    kind = "clock-jump"
+
+    @property
+    def end_s(self) -> float:
+        return math.inf
+
+
+Fault = (KillFault | FreezeFault | MavlinkLossFault | RangeDropoutFault | RangeOutlierFault
+         | ZenohFault | SolverFault | ClockJumpFault)
+#: the kinds that act inside the daemons (cg-planner run --test-fault)
+DAEMON_SIDE = (ZenohFault, SolverFault)
 
 _KEYS = {
     "kill": ({"vehicle", "at"}, set()),
@@ -97,33 +166,18 @@ _KEYS = {
     "mavlink-loss": ({"vehicle", "at", "for"}, set()),
     "range-dropout": ({"at", "for"}, {"pair"}),
     "range-outlier": ({"share", "bias"}, {"at", "for", "pair"}),
+    "zenoh-drop": ({"share", "keys"}, {"vehicle", "at", "for"}),
+    "zenoh-delay": ({"delay", "keys"}, {"share", "vehicle", "at", "for"}),
+    "zenoh-reorder": ({"share", "keys"}, {"vehicle", "at", "for"}),
+    "solver-slow": ({"vehicle", "delay"}, {"at", "for"}),
+    "solver-fail": ({"vehicle"}, {"at", "for"}),
+    "clock-jump": ({"at", "by"}, set()),
 }
 
 
 def parse_fault(text: str) -> Fault:
     """``KIND:key=value,...`` -> a fault dataclass; ValueError with a clear message."""
-    kind, sep, rest = text.strip().partition(":")
-    if kind not in _KEYS:
-        raise ValueError(f"unknown fault kind {kind!r} in {text!r}; kinds: {', '.join(_KEYS)}")
-    if not sep or not rest:
-        raise ValueError(f"{text!r}: expected {kind}:key=value,...")
-    kv: dict[str, str] = {}
-    for item in rest.split(","):
-        key, eq, value = item.partition("=")
-        key = key.strip()
-        if not eq or not key or not value.strip():
-            raise ValueError(f"{text!r}: expected key=value, got {item!r}")
-        if key in kv:
-            raise ValueError(f"{text!r}: {key} given twice")
-        kv[key] = value.strip()
-    need, optional = _KEYS[kind]
-    missing = need - kv.keys()
-    if missing:
-        raise ValueError(f"{text!r}: {kind} needs {', '.join(sorted(missing))}")
-    extra = kv.keys() - need - optional
-    if extra:
-        raise ValueError(f"{text!r}: {kind} takes no {', '.join(sorted(extra))} "
-                         f"(keys: {', '.join(sorted(need | optional))})")
+    kind, kv = split_spec(text, _KEYS)
 
     def number(key: str, lo: float = 0.0, lo_open: bool = False) -> float:
         try:
@@ -164,6 +218,24 @@ def parse_fault(text: str) -> Fault:
         return MavlinkLossFault(vehicle(), number("at"), number("for", lo_open=True))
     if kind == "range-dropout":
         return RangeDropoutFault(number("at"), number("for", lo_open=True), pair())
+    at = number("at") if "at" in kv else 0.0
+    dur = number("for", lo_open=True) if "for" in kv else math.inf
+    if kind.startswith("zenoh-"):
+        share = _number(text, kv, "share", hi=1.0) if "share" in kv else 1.0
+        delay = number("delay", lo_open=True) if kind == "zenoh-delay" else 0.0
+        return ZenohFault(kind[6:], parse_keys(text, kv["keys"]), share, delay,
+                          vehicle() if "vehicle" in kv else None, at, dur)
+    if kind.startswith("solver-"):
+        delay = number("delay", lo_open=True) if kind == "solver-slow" else 0.0
+        return SolverFault(kind[7:], vehicle(), delay, at, dur)
+    if kind == "clock-jump":
+        try:
+            by = float(kv["by"])
+        except ValueError:
+            raise ValueError(f"{text!r}: by must be a number (s), got {kv['by']!r}") from None
+        if not math.isfinite(by) or by == 0 or abs(by) > 60.0:
+            raise ValueError(f"{text!r}: by must be non-zero and within +-60 s, got {kv['by']!r}")
+        return ClockJumpFault(number("at"), by)
     share = number("share")
     if share > 1.0:
         raise ValueError(f"{text!r}: share must be in [0, 1], got {kv['share']!r}")
@@ -173,8 +245,6 @@ def parse_fault(text: str) -> Fault:
         raise ValueError(f"{text!r}: bias must be a number (m), got {kv['bias']!r}") from None
     if not math.isfinite(bias) or abs(bias) > 100.0:
         raise ValueError(f"{text!r}: bias must be finite and within +-100 m, got {kv['bias']!r}")
-    at = number("at") if "at" in kv else 0.0
-    dur = number("for", lo_open=True) if "for" in kv else math.inf
     return RangeOutlierFault(share, bias, at, dur, pair())
 
 
@@ -186,12 +256,23 @@ def fault_arg(text: str) -> Fault:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def check_faults(faults, n_robots: int, duration_s: float) -> None:
+def check_faults(faults, n_robots: int, duration_s: float, realtime: bool = False) -> None:
     """Cross-checks against the run (ValueError): ids exist, times inside the mission, at
-    most one process fault per daemon (a killed or frozen daemon cannot be frozen again)."""
+    most one process fault per daemon (a killed or frozen daemon cannot be frozen again),
+    Zenoh faults on one daemon's key not overlapping, a clock never set before 0, daemon-side
+    faults and clock jumps in lockstep only."""
     busy: dict[int, list] = {}
+    zenoh: list = []
+    jump = 0.0
     for f in faults:
-        ids = [f.vehicle] if hasattr(f, "vehicle") else list(f.pair or ())
+        if isinstance(f, (*DAEMON_SIDE, ClockJumpFault)) and realtime:
+            raise ValueError(f"fault {fault_spec(f)}: needs a lockstep run (not --realtime)")
+        if isinstance(f, ClockJumpFault):
+            ids = []
+        elif hasattr(f, "vehicle"):
+            ids = [] if f.vehicle is None else [f.vehicle]
+        else:
+            ids = list(f.pair or ())
         for v in ids:
             if not 1 <= v <= n_robots:
                 raise ValueError(f"fault {fault_spec(f)}: vehicle {v} not in 1..{n_robots}")
@@ -207,6 +288,19 @@ def check_faults(faults, n_robots: int, duration_s: float) -> None:
                     raise ValueError(f"faults {fault_spec(g)} and {fault_spec(f)} overlap on "
                                      f"daemon {f.vehicle}")
             busy.setdefault(f.vehicle, []).append(f)
+        if isinstance(f, ZenohFault):
+            for g in zenoh:
+                same_daemon = f.vehicle is None or g.vehicle is None or f.vehicle == g.vehicle
+                if (same_daemon and set(f.keys) & set(g.keys) and f.at_s < g.end_s
+                        and g.at_s < f.end_s):
+                    raise ValueError(f"faults {fault_spec(g)} and {fault_spec(f)} overlap on "
+                                     f"the same daemon's {'|'.join(sorted(set(f.keys) & set(g.keys)))}")
+            zenoh.append(f)
+    for f in sorted((f for f in faults if isinstance(f, ClockJumpFault)), key=lambda f: f.at_s):
+        jump += f.by_s
+        if f.at_s + jump < 0:
+            raise ValueError(f"fault {fault_spec(f)}: the clock would be set before 0 "
+                             f"(at + the jumps so far = {f.at_s + jump:g} s)")
 
 
 def fault_spec(f: Fault) -> str:
@@ -215,8 +309,25 @@ def fault_spec(f: Fault) -> str:
         return f"kill:vehicle={f.vehicle},at={f.at_s:g}"
     if isinstance(f, (FreezeFault, MavlinkLossFault)):
         return f"{f.kind}:vehicle={f.vehicle},at={f.at_s:g},for={f.for_s:g}"
-    pair = f",pair={f.pair[0]}-{f.pair[1]}" if f.pair else ""
+    pair = f",pair={f.pair[0]}-{f.pair[1]}" if getattr(f, "pair", None) else ""
     if isinstance(f, RangeDropoutFault):
         return f"range-dropout:at={f.at_s:g},for={f.for_s:g}{pair}"
+    if isinstance(f, ClockJumpFault):
+        return f"clock-jump:at={f.at_s:g},by={f.by_s:g}"
+    if isinstance(f, (ZenohFault, SolverFault)):
+        d = daemon_spec(f)
+        kind, _, rest = d.partition(":")
+        v = f",vehicle={f.vehicle}" if f.vehicle is not None else ""
+        return f"{kind}:{rest}{v}" if rest else f"{kind}:{v[1:]}"
     window = f",at={f.at_s:g}" + (f",for={f.for_s:g}" if math.isfinite(f.for_s) else "")
     return f"range-outlier:share={f.share:g},bias={f.bias_m:g}{window}{pair}"
+
+
+def daemon_spec(f, seed: int = 0) -> str:
+    """The ``cg-planner run --test-fault`` SPEC of a daemon-side fault (no vehicle: it goes
+    to the daemon(s) concerned; ``seed`` seeds the Zenoh faults' draws)."""
+    from planner.fault_injection import daemon_fault_spec
+    if isinstance(f, ZenohFault):
+        return daemon_fault_spec(ZenohFaultSpec(f.action, f.keys, f.share, f.delay_s, f.at_s,
+                                                f.for_s, seed))
+    return daemon_fault_spec(SolverFaultSpec(f.action, f.delay_s, f.at_s, f.for_s))

@@ -56,8 +56,9 @@ from planner.peers import Kind, PeerBus, Plan, State, Status, TickAck, zenoh_con
 from sim.autopilot import AutopilotConfig, FlightMode, LandedState
 from sim.clock import ClockPublisher, Pacer, TickBarrier
 from sim.experiment import P0_DIAG, initial_configurations, markdown_table, summarize
-from sim.faults import (FreezeFault, KillFault, MavlinkLossFault, RangeDropoutFault,
-                        RangeOutlierFault, check_faults, fault_arg, fault_spec)
+from sim.faults import (DAEMON_SIDE, ClockJumpFault, FreezeFault, KillFault, MavlinkLossFault,
+                        RangeDropoutFault, RangeOutlierFault, check_faults, daemon_spec,
+                        fault_arg, fault_spec)
 from sim.radio import RadioDriver
 from sim.radio_model import RadioConfig, RangingRadioModel
 from sim.vehicles import FleetConfig, SitlFleet
@@ -146,7 +147,7 @@ class RunConfig:
                 raise ValueError(f"{name}: need a positive number, got {v!r}")
         if self.takeoff_alt_m < 1.5:
             raise ValueError("takeoff_alt_m: at least 1.5 m")
-        check_faults(self.faults, self.n_robots, self.duration_s)
+        check_faults(self.faults, self.n_robots, self.duration_s, self.realtime)
 
 
 @dataclass(frozen=True)
@@ -686,6 +687,9 @@ class SitlRun:
                    "--clock", "wall" if cfg.realtime else "sim",
                    "--stats-out", str(stats), "--log-level", cfg.daemon_log_level,
                    "--listen", "tcp/127.0.0.1:0", "--connect", hub]
+            for i, f in enumerate(cfg.faults):     # test-only faults inside the daemon
+                if isinstance(f, DAEMON_SIDE) and f.vehicle in (None, vid):
+                    cmd += ["--test-fault", daemon_spec(f, seed=1000 * cfg.seed + i)]
             with open(logp, "w") as fh:
                 proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
                                         stdin=subprocess.DEVNULL, cwd=ROOT, env=env,
@@ -805,8 +809,19 @@ class SitlRun:
         once per clock tick, before the tick's Clock goes out: a daemon is killed or frozen
         between two of its ticks, after it acknowledged the previous one)."""
         for k, f in enumerate(self.cfg.faults):
-            if isinstance(f, (RangeDropoutFault, RangeOutlierFault)):
-                continue      # in the radio driver
+            if isinstance(f, (RangeDropoutFault, RangeOutlierFault, *DAEMON_SIDE)):
+                continue      # in the radio driver, in the daemons
+            if isinstance(f, ClockJumpFault):
+                if (k, "start") not in self._fault_done and t_m >= f.at_s - 1e-9:
+                    self._fault_done.add((k, "start"))
+                    before = self.clock.time_offset_s
+                    self.clock.time_offset_s += f.by_s      # the Clock messages ...
+                    self.radio.time_offset_s += f.by_s      # ... and the range stamps
+                    self._event(t_m, f, f"clock jumped by {f.by_s:+g} s", step=self.clock.step,
+                                daemon_time_before_s=round(t_m + before - self.offset_s, 6),
+                                daemon_time_after_s=round(t_m + self.clock.time_offset_s
+                                                          - self.offset_s, 6))
+                continue
             tap = self.taps[f.vehicle - 1]
             if (k, "start") not in self._fault_done and t_m >= f.at_s - 1e-9:
                 self._fault_done.add((k, "start"))
@@ -892,6 +907,7 @@ class SitlRun:
         counts = getattr(self.radio, "fault_counts", []) if hasattr(self, "radio") else []
         radio_k = [k for k, f in enumerate(self.cfg.faults)
                    if isinstance(f, (RangeDropoutFault, RangeOutlierFault))]
+        daemons = self._daemon_reports()
         faults = []
         for k, f in enumerate(self.cfg.faults):
             entry = {"spec": fault_spec(f), "kind": f.kind,
@@ -904,12 +920,43 @@ class SitlRun:
             else:
                 entry["plans_after_start"] = {
                     v: sum(1 for pv, ts in plans if pv == v and ts >= f.at_s) for v in self.ids}
+            if isinstance(f, DAEMON_SIDE):      # what the daemons counted about it
+                entry["daemons"] = {v: {n: c for n, c in daemons[v]["counters"].items()
+                                        if n.startswith(("fault.", "solve."))}
+                                    for v in self.ids if v in daemons
+                                    and f.vehicle in (None, v)}
             faults.append(entry)
         return {"faults": faults, "events": list(self.fault_events),
+                "daemons": daemons, "observer_counters": self.bus.counters() if self.bus else {},
                 "autopilot_modes": {v: list(x) for v, x in self.ap_modes.items()},
                 "daemon_status": status,
                 "offboard_losses_in_mission": dict(getattr(self, "offboard_losses", {})),
                 "tap_fault_dropped": {t.vehicle_id: dict(t.fault_dropped) for t in self.taps}}
+
+    def _daemon_reports(self) -> dict:
+        """What each daemon that exited normally wrote with ``--stats-out``: its counters
+        (without the MAVLink and CPU ones), its plan publications [seq, t] and each first
+        use of a neighbour's plan [neighbour, seq, t_start, t_used, age] (daemon time; the
+        start time from the observer's copy of the Plan, None if it never saw that one)."""
+        with self._lock:
+            starts = {(p["vehicle_id"], p["seq"]): p["t_start_s"] + self.offset_s
+                      for p in self.plans}        # back in daemon time
+        out = {}
+        for d in self.daemons:
+            try:
+                data = json.loads(d.stats_path.read_text())
+            except (OSError, ValueError):
+                continue
+            uses = []
+            for nbr, seq, _seen, used in data.get("plan_uses", []):
+                t0 = starts.get((nbr, seq))
+                uses.append([nbr, seq, t0, used, None if t0 is None else round(used - t0, 6)])
+            out[d.vehicle_id] = {
+                "counters": {n: c for n, c in data.get("counters", {}).items()
+                             if not n.startswith(("mavlink.", "cpu."))},
+                "plan_publications": data.get("plan_publications", []),
+                "neighbour_plan_uses": uses}
+        return out
 
     def _stop_daemons(self) -> None:
         self.phase = "stopping daemons"
@@ -1183,7 +1230,12 @@ def register(subparsers) -> None:
                    help="inject a fault (repeatable; mission seconds, wire ids): "
                         "kill:vehicle=V,at=T | freeze:vehicle=V,at=T,for=D | "
                         "mavlink-loss:vehicle=V,at=T,for=D | range-dropout:at=T,for=D[,pair=I-J] "
-                        "| range-outlier:share=P,bias=B[,at=T,for=D][,pair=I-J] (docs/sitl.md)")
+                        "| range-outlier:share=P,bias=B[,at=T,for=D][,pair=I-J] | "
+                        "zenoh-drop:share=P,keys=plan|state|twist|status[,vehicle=V,at=T,for=D] "
+                        "| zenoh-delay:delay=S[,share=P],keys=K[,...] | zenoh-reorder:share=P,"
+                        "keys=K[,...] | solver-slow:vehicle=V,delay=S[,at=T,for=D] | "
+                        "solver-fail:vehicle=V[,at=T,for=D] | clock-jump:at=T,by=S "
+                        "(docs/sitl.md)")
     p.add_argument("--log-level", default="WARNING")
     p.add_argument("--daemon-log-level", default="WARNING")
     p.set_defaults(func=_main)
