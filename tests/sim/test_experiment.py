@@ -100,3 +100,26 @@ def test_both_paper_protocols_use_the_experiment_solver_cap_not_the_daemons():
     assert eight.episode.planner.n_ctrl == 8 and eight.episode.r_m2 == 0.1 * eight.episode.ts_s
     assert three.episode.planner.max_wall_time_s == eight.episode.planner.max_wall_time_s
     assert eight.episode.planner.max_wall_time_s > PlannerConfig().max_wall_time_s
+
+
+def test_a_tree_edge_found_beyond_keep_within_is_held_not_dropped():
+    # Table III, configuration 1 / path 0: tree edges 5.7-6.9 m long at a replanning instant
+    # made every local problem of those robots infeasible (keep_within = 5 m h/2 later), the
+    # retry without tree edges let robot 7 fly 17 m from the team.  Follower 1 starts 6.5 m
+    # from the leader (its tree parent): the edge must be kept and shrink, not be dropped.
+    from sim.kinematic import plan_episode
+    from planner.model import leader_frame_state
+    cfg = EpisodeConfig(tf_s=3.0, replan_period_s=1.5, min_horizon_s=1.0,
+                        planner=PlannerConfig(n_steps=8, max_wall_time_s=60.0))
+    q0 = np.array([[0.0, 0.0, 0.0, 0.0], [6.5, 0.0, 0.0, 0.0], [3.0, 2.0, 0.0, 1.0]])
+    rng = np.random.default_rng(5)
+    plans = ex.random_paths(rng, 3, cfg, 0.2)
+    diag = {}
+    ep = plan_episode(q0, plans, "same", leader_frame_state(q0), rng, cfg, diagnostics=diag)
+    assert ep.connectivity["relaxed_solves"] == 0
+    assert ep.connectivity["isolated_robot_steps"] == 0
+    assert {s["robot"] for s in diag["solves"]} == {0, 1, 2}
+    assert all(s["parent"] == 0 for s in diag["solves"] if s["robot"] == 1)
+    d01 = np.linalg.norm(ep.true_poses[:, 1, :3] - ep.true_poses[:, 0, :3], axis=1)
+    # never longer than at the start (plus what the estimates' error allows), shorter at tf
+    assert d01.max() <= 6.5 + 0.1 and d01[-1] <= 6.5 - 0.5
