@@ -254,6 +254,7 @@ class Daemon:
         self.plan: InputSpline | None = None
         self._plan_seq = 0
         self._plan_is_final = False       # fixed-tf: no more replanning
+        self._final_plan: InputSpline | None = None   # the plan accepted as the last one
         self._last_solve_s = 0.0
         self._solver_ok = False
         self._next_replan_s = -math.inf
@@ -943,6 +944,7 @@ class Daemon:
         if self.config.planner.horizon_mode == "fixed_tf" and \
                 job.horizon_s - self.config.planner.replan_period_s < self.config.planner.min_horizon_s:
             self._plan_is_final = True
+            self._final_plan = res.plan
         try:
             msg = Plan(self.vehicle_id, self._plan_seq, res.plan.t_start_s, res.plan.duration_s,
                        np.asarray(res.plan.control_points), job.x_hat, job.P, res.plan.degree)
@@ -976,7 +978,11 @@ class Daemon:
         p = self.plan
         if p is None or not p.covers(now) or now < p.t_start_s:
             return False
-        return self._plan_is_final or now - p.t_start_s <= self.config.safety.plan_max_age_s
+        # only the plan accepted as the final one is exempt from the age rule: when the
+        # replanning ends with an older plan in force (the last solves failed or were late),
+        # that plan still expires (it was resurrected once the horizon ran short)
+        final = self._plan_is_final and p is self._final_plan
+        return final or now - p.t_start_s <= self.config.safety.plan_max_age_s
 
     # -- command
     def _command(self, now: float, tel: VehicleTelemetry, have_neighbours: bool) -> None:
