@@ -7,7 +7,8 @@ import sys
 from flight.cli import dispatch
 from planner.threads import limit_native_threads
 
-_SUBCOMMANDS = ("sim.experiment", "sim.vehicles", "sim.runner", "sim.bench_physics")
+_SUBCOMMANDS = ("sim.experiment", "sim.vehicles", "sim.runner", "sim.bench_physics",
+               "sim.soak")
 
 
 def main(argv: list[str] | None = None) -> int:

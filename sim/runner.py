@@ -118,6 +118,8 @@ class RunConfig:
     swarm: str | None = None         # default: sitl<pid>
     obstacles: tuple[BoxObstacle, ...] = ()   # static boxes (ranges through them are NLOS)
     faults: tuple = ()               # sim.faults dataclasses (cg-sim run --fault), mission time
+    horizon_mode: str = "fixed_tf"   # the paper's tf = duration_s; "receding": a horizon of
+    receding_horizon_s: float = 15.0  # this length replanned to the end (cg-sim soak)
 
     @property
     def solve_cap_s(self) -> float:
@@ -133,6 +135,8 @@ class RunConfig:
             raise ValueError(f"duration: need 1 to 600 s, got {self.duration_s!r}")
         if self.metric not in ("same", "trace"):
             raise ValueError(f"metric: the daemon plans with same or trace, got {self.metric!r}")
+        if self.horizon_mode not in ("fixed_tf", "receding"):
+            raise ValueError(f"horizon_mode: fixed_tf or receding, got {self.horizon_mode!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed: need a non-negative integer, got {self.seed!r}")
         if not 0 <= self.configuration < 4:
@@ -405,11 +409,13 @@ class DaemonProcess:
 
 def _swarm_toml(cfg: RunConfig, x0: dict[int, np.ndarray]) -> str:
     ids = list(range(1, cfg.n_robots + 1))
+    fixed = cfg.horizon_mode == "fixed_tf"
     lines = ["# written by cg-sim run", "[swarm]", f"vehicle_ids = {ids}", "leader_id = 1", "",
              "[estimation]", f"ts_s = {cfg.clock_period_s}",
              f"range_var_m2 = {cfg.radio.noise_variance_m2}", "",
-             "[planner]", f'objective = "{cfg.metric}"', 'horizon_mode = "fixed_tf"',
-             f"horizon_s = {cfg.duration_s}", f"replan_period_s = {cfg.replan_period_s}",
+             "[planner]", f'objective = "{cfg.metric}"', f'horizon_mode = "{cfg.horizon_mode}"',
+             f"horizon_s = {cfg.duration_s if fixed else cfg.receding_horizon_s}",
+             f"replan_period_s = {cfg.replan_period_s}",
              f"max_solve_s = {cfg.solve_cap_s}", f"solve_deadline_s = {cfg.solve_deadline_s}",
              f"d_up_m = {cfg.radio.max_range_m}" if cfg.radio.max_range_m > 5.0 else "",
              f"seed = {cfg.seed}", "",
