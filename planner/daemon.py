@@ -269,6 +269,7 @@ class Daemon:
         self._next_status_s = -math.inf
         self._last_status_t = -math.inf
         self._last_now: float | None = None
+        self._clock_stuck = False
         self._mission_start_s: float | None = None
         self._last_cmd = np.zeros(4)
         self._plan_seen: dict[int, tuple[int, float]] = {}   # neighbour -> (seq, first seen)
@@ -599,6 +600,9 @@ class Daemon:
         now = self.clock.now_s()
         clock_ok = self._last_now is None or now > self._last_now
         self._last_now = now
+        self._clock_stuck = not clock_ok     # time did not advance (e.g. a backward jump)
+        if not clock_ok:
+            self._counters["clock.not_advancing"] += 1
         tel = self.link.telemetry()
         u_own = self._own_twist(tel)
         t_sample = now - (tel.velocity_age_s if math.isfinite(tel.velocity_age_s) else 0.0)
@@ -997,6 +1001,12 @@ class Daemon:
             self._mode = Mode.HOLDING   # latched: the autopilot's failsafe has the vehicle
             return
         zero = np.zeros(4)
+        if self._clock_stuck:
+            # no time has passed that we can tell: no plan can be evaluated for it (the
+            # vehicle would fly its last velocity blind), so zero velocity until it does
+            self._mode = Mode.BRAKING
+            self._send(zero, now)
+            return
         if self.plan_valid(now):
             self._expired_since = None
             if self._guard_brake:

@@ -66,6 +66,7 @@ class FlightLinkAdapter:
         self._engagement: TickedOffboardEngagement | None = None
         self._rx = monitor   # lockstep: created before the link connected
         self.sync_timeouts = 0
+        self._last_tick_s: float | None = None
 
     def counters(self) -> dict[str, int]:
         """The MAVLink receive path's counters (flight.link.VehicleLink.counters)."""
@@ -144,8 +145,15 @@ class FlightLinkAdapter:
             except CommandError as exc:
                 log.warning("%s", exc)
                 self._requests.pop(0)
-        if final:
+        now = self.link.clock()
+        if final or (step is not None and self._last_tick_s is not None
+                     and now <= self._last_tick_s):
+            # the last one, now; or a tick at which the clock did not advance (a backward
+            # jump held it): one setpoint per tick still goes out, else the autopilot would
+            # fly the previous one until its offboard-loss failsafe
             self.streamer._last_pump_s = None
+        if step is not None:
+            self._last_tick_s = now
         self.streamer.pump()
         if step is not None and not final:
             link = self.link

@@ -461,6 +461,7 @@ class SitlRun:
         self.killed: set[int] = set()
         self.frozen: set[int] = set()
         self._fault_done: set[tuple[int, str]] = set()
+        self._jump_ranges0: dict[int, int] = {}
         self.ap_modes: dict[int, list] = {v: [] for v in self.ids}
         self.daemon_status: dict[int, list] = {v: [] for v in self.ids}
 
@@ -827,6 +828,15 @@ class SitlRun:
                                 daemon_time_before_s=round(t_m + before - self.offset_s, 6),
                                 daemon_time_after_s=round(t_m + self.clock.time_offset_s
                                                           - self.offset_s, 6))
+                    self._jump_ranges0[k] = self.radio.stats.total
+                elif (f.by_s < 0 and (k, "end") not in self._fault_done
+                      and (k, "start") in self._fault_done and t_m >= f.at_s - f.by_s - 1e-9):
+                    # backward: the simulation clock is where the daemons' was before the
+                    # jump; what the radio stamped in between repeats times already seen
+                    self._fault_done.add((k, "end"))
+                    self._event(t_m, f, "clock caught up with the time before the jump",
+                                step=self.clock.step, ranges_published_in_repeated_time=(
+                                    self.radio.stats.total - self._jump_ranges0[k]))
                 continue
             tap = self.taps[f.vehicle - 1]
             if (k, "start") not in self._fault_done and t_m >= f.at_s - 1e-9:

@@ -36,8 +36,9 @@ import pytest
 from flight.link import LinkConfig
 from planner.config import DaemonSection, PlanningSection, SafetySection
 from sim.autopilot import AutopilotConfig
-from sim.faults import (FreezeFault, KillFault, MavlinkLossFault, RangeDropoutFault,
-                        RangeOutlierFault, parse_fault)
+from sim.faults import (ClockJumpFault, FreezeFault, KillFault, MavlinkLossFault,
+                        RangeDropoutFault, RangeOutlierFault, SolverFault, ZenohFault,
+                        fault_spec, parse_fault)
 from sim.runner import RunConfig, RunError, SitlRun
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -94,9 +95,19 @@ def _drop_time(status, gone, t_fault):
     ("range-dropout:at=4,for=3", RangeDropoutFault(4.0, 3.0)),
     ("range-dropout:at=4,for=3,pair=2-1", RangeDropoutFault(4.0, 3.0, (1, 2))),
     ("range-outlier:share=0.05,bias=2", RangeOutlierFault(0.05, 2.0)),
+    ("zenoh-drop:share=0.3,keys=state|plan,vehicle=2",
+     ZenohFault("drop", ("plan", "state"), 0.3, 0.0, 2)),
+    ("zenoh-delay:delay=0.4,keys=plan,at=1,for=2", ZenohFault("delay", ("plan",), 1.0, 0.4,
+                                                              None, 1.0, 2.0)),
+    ("zenoh-reorder:share=0.5,keys=twist,vehicle=1", ZenohFault("reorder", ("twist",), 0.5,
+                                                                0.0, 1)),
+    ("solver-slow:vehicle=3,delay=0.5,for=3", SolverFault("slow", 3, 0.5, 0.0, 3.0)),
+    ("solver-fail:vehicle=2,at=1.5", SolverFault("fail", 2, 0.0, 1.5)),
+    ("clock-jump:at=3,by=-1.5", ClockJumpFault(3.0, -1.5)),
 ])
 def test_fault_specs_parse_into_frozen_dataclasses(spec, fault):
     assert parse_fault(spec) == fault
+    assert parse_fault(fault_spec(fault)) == fault      # the canonical SPEC round-trips
     with pytest.raises(Exception):
         fault.at_s = 1.0          # frozen
 
@@ -112,6 +123,10 @@ def test_fault_specs_parse_into_frozen_dataclasses(spec, fault):
     (["--fault", "kill:vehicle=9,at=1"], "vehicle 9 not in 1..3"),
     (["--duration", "5", "--fault", "kill:vehicle=2,at=6"], "is not before the mission's end"),
     (["--fault", "kill:vehicle=2,at=1", "--fault", "freeze:vehicle=2,at=2,for=1"], "overlap"),
+    (["--fault", "zenoh-drop:share=0.3,keys=tick"], "keys must be one or more of plan|state"),
+    (["--fault", "solver-slow:vehicle=2"], "solver-slow needs delay"),
+    (["--fault", "clock-jump:at=1,by=-2"], "the clock would be set before 0"),
+    (["--realtime", "--fault", "solver-fail:vehicle=2"], "needs a lockstep run"),
 ])
 def test_bad_fault_specs_are_one_clear_line_and_exit_2(args, message):
     p = subprocess.run([sys.executable, "-m", "sim.cli", "run", *args], cwd=ROOT,
