@@ -35,8 +35,11 @@ Constraints (not all in the paper; docs/math.md gives the reasons)
 
 Solver: IPOPT with exact Hessian, built once per problem shape (role, neighbour slots, K,
 N, objective) and re-solved with new parameters; warm start from the previous solution
-refit on the shifted horizon (primal) and the previous multipliers; a wall-time cap; on failure or timeout the
-previous plan stays in force and the result says so (:class:`SolveStatus`).
+refit on the shifted horizon (primal) and the previous multipliers; a wall-time cap.  A solve
+cut short by the cap (or the iteration limit) still yields a plan when its last iterate is
+feasible, checked on the plan's own poses, and better than the plan in force
+(``SolveStatus.FEASIBLE``); otherwise, and on any failure, the previous plan stays in force
+and the result says so (:class:`SolveStatus`).
 """
 
 from __future__ import annotations
@@ -76,6 +79,14 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: Violation of a collision or connectivity row (m) tolerated when an interrupted solve's
+#: iterate is checked (IPOPT's own constr_viol_tol is 1e-4 on the scaled problem; the rows
+#: already include the L h / 4 sampling margin, centimetres at the defaults).
+FEASIBILITY_TOL_M = 1e-6
+#: Relative gain in the metric over the initial guess for which an interrupted solve's
+#: feasible iterate replaces the plan in force (a smaller one is not worth a new plan).
+MIN_IMPROVEMENT = 1e-3
+
 
 class Objective(str, enum.Enum):
     SAME = "same"
@@ -91,6 +102,8 @@ class Role(str, enum.Enum):
 class SolveStatus(str, enum.Enum):
     OPTIMAL = "optimal"
     ACCEPTABLE = "acceptable"           # IPOPT's acceptable tolerance reached
+    FEASIBLE = "feasible"               # cap hit, but the last iterate is feasible and better
+                                        # than the guess (the plan in force, shifted): taken
     TIMEOUT = "timeout"                 # wall-time cap hit; previous plan kept
     ITERATION_LIMIT = "iteration_limit"  # previous plan kept
     INFEASIBLE = "infeasible"           # previous plan kept
@@ -99,7 +112,7 @@ class SolveStatus(str, enum.Enum):
 
     @property
     def accepted(self) -> bool:
-        return self in (SolveStatus.OPTIMAL, SolveStatus.ACCEPTABLE)
+        return self in (SolveStatus.OPTIMAL, SolveStatus.ACCEPTABLE, SolveStatus.FEASIBLE)
 
 
 _IPOPT_STATUS = {
@@ -445,6 +458,7 @@ class _Built:
     nlp: dict
     objective_fn: ca.Function       # (c, p) -> metric (unscaled, to be maximized)
     lift_fn: ca.Function            # (c, p) -> lifted entries at c
+    constraints_fn: ca.Function     # (c, p) -> inequality rows at c (single shooting)
     solvers: dict = field(default_factory=dict)
 
     def solver(self, cfg: PlannerConfig, warm: bool):
@@ -481,13 +495,14 @@ def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of
     g = ca.vertcat(ineq_vec, *[s.residuals for s in shootings], *ties)
     nlp = {"x": x, "p": p_vec, "f": -metric_of(lifted_infos, samples_m) / scale, "g": g}
     samples_s = [s.single for s in shootings]
-    infos_single, _ = assemble(samples_s)
+    infos_single, ineq_single = assemble(samples_s)
     init = ca.vertcat(*[s.initial for s in shootings],
                       *[_vech(b) / info_scale for b in infos_single])
     n_lift = int(x.shape[0] - c.shape[0])
     return _Built(par, c.shape[0], n_lift, int(ineq_vec.shape[0]), nlp,
                   ca.Function("metric", [c, p_vec], [metric_of(infos_single, samples_s)]),
-                  ca.Function("lift", [c, p_vec], [init]))
+                  ca.Function("lift", [c, p_vec], [init]),
+                  ca.Function("constraints", [c, p_vec], [ca.vertcat(*ineq_single)]))
 
 
 def _constraint_block(own_cols, nbr_cols, h, cfg, clearance):
@@ -673,9 +688,14 @@ class _Solver:
         c_opt = np.clip(np.asarray(sol["x"]).ravel()[:built.n_c], lbc, ubc)
         metric0 = float(built.objective_fn(c0, p))
         per = KAPPA * cfg.n_ctrl
+        if status in (SolveStatus.TIMEOUT, SolveStatus.ITERATION_LIMIT) \
+                and int(stats.get("iter_count", 0)) > 0 \
+                and self._usable_iterate(built, c_opt, c0, p, lbg_ineq, metric0):
+            status = SolveStatus.FEASIBLE
         if status.accepted and np.all(np.isfinite(c_opt)):
             metric = float(built.objective_fn(c_opt, p))
-            self._lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+            if status is not SolveStatus.FEASIBLE:    # an interrupted solve's multipliers
+                self._lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
             plans = [InputSpline(t0_s, horizon_s, c_opt[r * per:(r + 1) * per]
                                  .reshape(KAPPA, cfg.n_ctrl).copy(), cfg.degree)
                      for r in range(n_robots_in_x)]
@@ -685,6 +705,25 @@ class _Solver:
                     stats.get("return_status"))
         return PlanResult(status, previous, float("nan"), metric0, int(stats.get("iter_count", 0)),
                           elapsed, True, stats.get("return_status", "")), []
+
+    @staticmethod
+    def _usable_iterate(built: _Built, c: np.ndarray, c0: np.ndarray, p: np.ndarray,
+                        lbg_ineq: np.ndarray, metric0: float) -> bool:
+        """An interrupted solve's last iterate is worth flying if it satisfies every
+        inequality, re-evaluated in single shooting (on the poses the plan really gives,
+        not on IPOPT's not yet consistent lifted variables), and either the initial guess
+        (the plan in force, shifted to the new horizon) does not, or the iterate improves
+        its metric by at least ``MIN_IMPROVEMENT`` (relative)."""
+        if not np.all(np.isfinite(c)):
+            return False
+        g = np.asarray(built.constraints_fn(c, p), dtype=float).ravel()
+        if not np.all(g >= lbg_ineq - FEASIBILITY_TOL_M):
+            return False
+        g0 = np.asarray(built.constraints_fn(c0, p), dtype=float).ravel()
+        if not np.all(g0 >= lbg_ineq - FEASIBILITY_TOL_M):
+            return True
+        metric = float(built.objective_fn(c, p))
+        return bool(np.isfinite(metric) and metric > metric0 + MIN_IMPROVEMENT * abs(metric0))
 
 
 def _flat(ctrl: np.ndarray) -> np.ndarray:

@@ -167,6 +167,44 @@ def test_timeout_keeps_previous_plan_and_says_so():
     assert res.kept_previous and res.plan is first.plan and hurried.current is first.plan
 
 
+def test_interrupted_solve_flies_its_iterate_only_when_feasible_and_better():
+    """A solve stopped by the iteration limit (deterministic, unlike the wall-time cap,
+    which takes the same path) takes its last iterate as the plan only if that iterate keeps
+    every constraint and improves on the initial guess, or the guess itself broke one;
+    otherwise the previous plan stays.  Checked with the numpy Gramian and on a grid ten
+    times finer than the optimizer's, and both outcomes must occur."""
+    from planner.metrics import generalized_mean_min
+    outcomes = set()
+    for seed in (0, 2, 3):
+        q, plans = scenario(seed)
+        nbrs, priors = follower_problem(q, plans)
+        guess_block, guess_dmin, _ = numpy_block_and_min_distance(q, plans[1], nbrs, 1)
+        h = TF / CFG.n_steps
+        own = op.predict_poses(q[1], plans[1], 0.0, TF, CFG.n_steps)[1:, :3]
+        tree_ok = all(np.all(np.linalg.norm(own - op.predict_poses(
+            nb.pose0, nb.plan, 0.0, TF, CFG.n_steps)[1:, :3], axis=1) <= CFG.keep_within_m)
+            for nb in nbrs if nb.tree_edge)
+        guess_ok = tree_ok and guess_dmin >= CFG.collision_m + CFG.max_closing_speed_m_s * h / 4.0
+        for k in (1, 3, 8):
+            planner = op.LocalPlanner(replace(CFG, max_iter=k), op.Role.FOLLOWER, 2)
+            previous = InputSpline(0.0, TF, np.zeros((4, CFG.n_ctrl)))
+            planner.current = previous
+            res = planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
+            outcomes.add(res.status)
+            if res.status is op.SolveStatus.FEASIBLE:
+                assert not res.kept_previous and planner.current is res.plan
+                _, dmin, u = numpy_block_and_min_distance(q, res.plan, nbrs, 1, fine=10)
+                assert np.all(np.abs(u) <= 1.0 + 1e-9) and dmin >= CFG.collision_m
+                if guess_ok:
+                    block, _, _ = numpy_block_and_min_distance(q, res.plan, nbrs, 1)
+                    gain = generalized_mean_min(block, CFG.p) / generalized_mean_min(guess_block, CFG.p)
+                    assert gain >= 1.0 + op.MIN_IMPROVEMENT * (1 - 1e-6), (seed, k, gain)
+            else:
+                assert res.status is op.SolveStatus.ITERATION_LIMIT
+                assert res.kept_previous and res.plan is previous
+    assert outcomes == {op.SolveStatus.FEASIBLE, op.SolveStatus.ITERATION_LIMIT}
+
+
 def test_bad_parameters_raise_value_error():
     q, plans = scenario(0)
     nbrs, priors = follower_problem(q, plans)
