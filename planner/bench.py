@@ -42,6 +42,7 @@ import platform
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -351,7 +352,10 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
         scenarios = [local_scenario(rng, n_nb, wall_cap_s) for _ in range(repeats)]
         guesses = [random_plan(rng, 0.0, TF_S, scenarios[0].cfg.n_ctrl) for _ in range(repeats)]
         build_s = _prime_local(scenarios[0], n_nb)
-        cold_zero, cold_rand, warm = [], [], []
+        capped_cfg = replace(scenarios[0].cfg, max_wall_time_s=PlannerConfig().max_wall_time_s)
+        if with_local:
+            _build_local(capped_cfg, Role.FOLLOWER, n_nb, Objective.SAME).solver(capped_cfg, False)
+        cold_zero, cold_rand, warm, capped = [], [], [], []
         if with_local or with_baseline:
             for sc, guess in zip(scenarios, guesses):
                 lp = LocalPlanner(sc.cfg, Role.FOLLOWER, n_nb, Objective.SAME)
@@ -368,6 +372,13 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                     plan = lp.current
                 lz = LocalPlanner(sc.cfg, Role.FOLLOWER, n_nb, Objective.SAME)
                 cold_zero.append(_timed(lz.solve, *sc.solve_args(), warm=False))
+                # the same cold solve under the daemon's default cap: what a capped solve
+                # yields (SolveStatus.FEASIBLE: its feasible, improving last iterate)
+                lc = LocalPlanner(capped_cfg, Role.FOLLOWER, n_nb, Objective.SAME)
+                res_c = lc.solve(*sc.solve_args(), initial=guess, warm=False)
+                capped.append((res_c.status.value, res_c.objective / rec[0].objective
+                               if res_c.plan is not None and not res_c.kept_previous
+                               and rec[0].status.accepted else float("nan")))
         if with_local:
             cfg = scenarios[0].cfg
             local_rows.append({
@@ -376,6 +387,10 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                 "build_s": build_s, "wall_cap_s": wall_cap_s,
                 "cold_zero": _solve_summary(cold_zero), "cold_random": _solve_summary(cold_rand),
                 "warm": _solve_summary(warm),
+                "default_cap_cold": {
+                    "status": dict(Counter(st for st, _ in capped)),
+                    "metric_vs_uncapped_median": float(np.nanmedian([r for _, r in capped]))
+                    if any(np.isfinite(r) for _, r in capped) else float("nan")},
                 "over_default_cap": {
                     "cold": int(sum(w > PlannerConfig().max_wall_time_s
                                     for _, w, _ in cold_zero + cold_rand)),
@@ -606,7 +621,12 @@ def markdown(report: dict) -> str:
                 + ", ".join(f"{r['neighbours']} neighbours {r['build_s']:.2f} s" for r in report["local"])
                 + ". Solves over the planner's default 0.5 s cap: "
                 + ", ".join(f"{r['neighbours']} nbrs cold {r['over_default_cap']['cold']}, "
-                            f"warm {r['over_default_cap']['warm']}" for r in report["local"]) + ".", ""]
+                            f"warm {r['over_default_cap']['warm']}" for r in report["local"]) + ".",
+                "The cold random-guess solves again under that cap: "
+                + ", ".join(f"{r['neighbours']} nbrs {_status_str(r['default_cap_cold']['status'])}"
+                            f" (metric of the plans taken / uncapped, median "
+                            f"{r['default_cap_cold']['metric_vs_uncapped_median']:.2f})"
+                            for r in report["local"] if "default_cap_cold" in r) + ".", ""]
     if "central" in report:
         c = report["central"]
         out += [f"## Centralized lambda_min, {c['robots']} robots (CentralPlanner.solve wall time)",
