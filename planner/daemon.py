@@ -913,7 +913,11 @@ class Daemon:
         job = SolveJob(now, horizon, pose0, own_prior, tuple(infos), x_hat, P, initial)
         if self.worker.submit(job):
             self._counters["solve.submitted"] += 1
-            self._next_replan_s = now + pc.replan_period_s
+            # the next replan on the swarm's common grid k T_r of daemon time (the paper's
+            # and sim.kinematic's synchronous replanning): in lockstep every daemon's solve
+            # then falls in the same tick and they run in parallel (docs/performance.md)
+            self._next_replan_s = (math.floor(now / pc.replan_period_s + 1e-6) + 1) * \
+                pc.replan_period_s
             if self.lockstep:
                 # the solve takes no simulation time: the tick waits for it (docs/daemon.md)
                 if not self.worker.wait_idle(LOCKSTEP_SOLVE_TIMEOUT_S):
