@@ -85,13 +85,88 @@ def report(out: str | Path, extra: dict | None = None, warmup_s: float = WARMUP_
     return data
 
 
-def soak(cfg: RunConfig, period_s: float = 5.0, progress=None) -> dict:
+class _MissionProfile:
+    """``--profile``: wall time of the runner's mission loop by part (the barrier wait per
+    clock step, the physics with the taps, MuJoCo alone, the radio, the taps' lockstep
+    waits), by wrapping those methods of one :class:`SitlRun` (instrumentation only: no
+    input of the run changes)."""
+
+    def __init__(self, run: SitlRun) -> None:
+        self.run = run
+        self.total: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self.steps: list[tuple[int, float]] = []     # (clock step, barrier wait wall s)
+        self.mission_wall_s = 0.0
+        orig_start, orig_handover, orig_mission = run._start, run._handover, run._mission
+
+        def start(*a):
+            orig_start(*a)
+            self._wrap(run, "_step", "physics_with_taps")
+            self._wrap(run.fleet, "step", "mujoco")
+            for tap in run.taps:
+                self._wrap(tap, "wait_daemon", "tap_wait_daemon")
+            wait_all = run.barrier.wait_all
+
+            def timed_wait(step, *a, **k):
+                t0 = time.perf_counter()
+                try:
+                    return wait_all(step, *a, **k)
+                finally:
+                    dt = time.perf_counter() - t0
+                    self.steps.append((step, dt))
+                    self._add("barrier_wait", dt)
+            run.barrier.wait_all = timed_wait
+
+        def handover(*a):
+            orig_handover(*a)
+            self._wrap(run.radio, "sample", "radio")
+            self._wrap(run.clock, "publish", "clock_publish")
+
+        def mission():
+            t0 = time.monotonic()
+            try:
+                orig_mission()
+            finally:
+                self.mission_wall_s = time.monotonic() - t0
+        run._start, run._handover, run._mission = start, handover, mission
+
+    def _add(self, key: str, dt: float) -> None:
+        self.total[key] = self.total.get(key, 0.0) + dt
+        self.calls[key] = self.calls.get(key, 0) + 1
+
+    def _wrap(self, obj, name: str, key: str) -> None:
+        f = getattr(obj, name)
+
+        def w(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                if self.run.phase == "mission":
+                    self._add(key, time.perf_counter() - t0)
+        setattr(obj, name, w)
+
+    def summary(self) -> dict:
+        waits = sorted(dt for _, dt in self.steps)
+        slow = [dt for dt in waits if dt > 0.3]
+        fast = [dt for dt in waits if dt <= 0.3]
+        return {"mission_wall_s": self.mission_wall_s, "steps": len(waits),
+                "parts_wall_s": {k: round(v, 3) for k, v in self.total.items()},
+                "parts_calls": dict(self.calls),
+                "steps_over_0.3s": len(slow), "steps_over_0.3s_wall_s": round(sum(slow), 3),
+                "other_steps_wall_s": round(sum(fast), 3),
+                "other_steps_median_s": round(fast[len(fast) // 2], 4) if fast else None,
+                "barrier_wait_per_step_s": [[k, round(dt, 4)] for k, dt in self.steps]}
+
+
+def soak(cfg: RunConfig, period_s: float = 5.0, progress=None, profile: bool = False) -> dict:
     """Run ``cfg`` with the sampler; return the report (the run's record in ``record`` if it
     completed, ``status`` otherwise).  Exceptions of the run propagate after the report is
     written."""
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     run = SitlRun(cfg, progress)
+    prof = _MissionProfile(run) if profile else None
     me = os.getpid()
 
     def procs() -> dict[str, int]:
@@ -127,6 +202,8 @@ def soak(cfg: RunConfig, period_s: float = 5.0, progress=None) -> dict:
         extra = {"status": status, "config": _config_dict(cfg), "wall_s": time.monotonic() - wall0,
                  "load_at_start": load0, "load_at_end": os.getloadavg(),
                  "daemon_stats": _daemon_stats(out, run.ids), "record": record}
+        if prof is not None:
+            extra["profile"] = prof.summary()
         data = report(out, extra)
     return data
 
@@ -154,6 +231,9 @@ def register(subparsers) -> None:
                    help="wall s a daemon may take to acknowledge a tick before the run ends "
                         "with an error (default 600: eight daemons' cold solves, each retried "
                         "once when infeasible and capped at 30 s, took > 60 s at load 10-15)")
+    p.add_argument("--profile", action="store_true",
+                   help="also time the runner's mission loop by part and the barrier wait of "
+                        "every clock step (resources.json, 'profile')")
     p.add_argument("--report", metavar="DIR",
                    help="only rebuild DIR/resources.json and .png from DIR/resources.jsonl")
     p.add_argument("--log-level", default="WARNING")
@@ -175,6 +255,13 @@ def _print_summary(data: dict) -> None:
         print(f"{name:10s} {s['rss_first_mb']:7.1f} -> {s['rss_last_mb']:7.1f} "
               f"({s['rss_max_mb']:7.1f})   {fit:28s}  {s['cpu_s_per_sim_s'] or 0:8.3f}   "
               f"{s['cpu_share'] or 0:6.3f}")
+
+
+def _print_daemon_stats(data: dict) -> None:
+    for name, d in sorted((data.get("daemon_stats") or {}).items()):
+        print(f"{name}: own CPU {d['cpu_s'] or 0:.1f} s, solver {d['solver_cpu_s']:.1f} s in "
+              f"{d['solves']} solves ({d['accepted']} accepted), loop {d['loop_cpu_s']:.1f} s "
+              f"in {d['ticks']} ticks")
 
 
 def _main(args) -> int:
@@ -199,7 +286,7 @@ def _main(args) -> int:
                      f"{len(cfg.faults)} faults, samples every {args.sample_period:g} s, "
                      f"output in {cfg.out_dir}\n")
     try:
-        data = soak(cfg, args.sample_period, _bar(sys.stderr))
+        data = soak(cfg, args.sample_period, _bar(sys.stderr), profile=args.profile)
     except (RunError, FlightError, OSError) as exc:
         sys.stderr.write(f"\ncg-sim soak: error: {exc}\n")
         _print_summary(json.loads((Path(cfg.out_dir) / "resources.json").read_text()))
@@ -211,6 +298,13 @@ def _main(args) -> int:
         return 130
     sys.stderr.write("\n")
     _print_summary(data)
+    _print_daemon_stats(data)
+    if "profile" in data:
+        pr = data["profile"]
+        print(f"mission loop {pr['mission_wall_s']:.1f} s wall, {pr['steps']} clock steps: "
+              f"{pr['steps_over_0.3s']} waited > 0.3 s at the barrier ({pr['steps_over_0.3s_wall_s']:.1f} s), "
+              f"the others {pr['other_steps_wall_s']:.1f} s (median {pr['other_steps_median_s']} s)")
+        print("  " + ", ".join(f"{k} {v:.2f} s" for k, v in pr["parts_wall_s"].items()))
     for f in ("resources.jsonl", "resources.json", "resources.png"):
         print(f"wrote {Path(cfg.out_dir) / f}")
     return 0

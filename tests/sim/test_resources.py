@@ -5,11 +5,11 @@
   burnt, and a process that is gone (or a zombie) reads as None;
 * the fit and the summary are exact on made-up samples (a restarted process is a new
   segment);
-* `cg-sim soak --robots 3 --duration 3 --sample-period 0.5` (MuJoCo, autopilots, three real
+* `cg-sim soak --robots 3 --duration 3 --sample-period 0.5 --profile` (MuJoCo, autopilots, three real
   `cg-planner run` daemons in lockstep): one sample per 0.5 simulated s of the mission,
   every daemon and the runner in each, RSS and CPU within sane bounds, CPU never going
   back, CPU share below the machine's cores, the fits, the plot, and `--report` rebuilding
-  the same summary from the JSON lines (~25-45 s of wall time on the loaded 2-core machine).
+  the same summary from the JSON lines; the profile has one barrier wait per clock step (~45-60 s of wall time on the loaded 2-core machine).
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ def test_fit_and_summary_on_made_up_samples(tmp_path):
 def test_cg_sim_soak_records_sane_resources_of_every_daemon(tmp_path):
     out = tmp_path / "soak"
     cmd = [sys.executable, "-m", "sim.cli", "soak", "--robots", "3", "--duration", "3",
-           "--sample-period", "0.5", "--out", str(out)]
+           "--sample-period", "0.5", "--profile", "--out", str(out)]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-2000:]
     header, samples = read_samples(out / "resources.jsonl")
@@ -138,6 +138,13 @@ def test_cg_sim_soak_records_sane_resources_of_every_daemon(tmp_path):
         assert own["solver_cpu_s"] + own["loop_cpu_s"] <= own["cpu_s"] + 0.05
         # its own process_time spans its whole loop, the samples a part of it
         assert own["cpu_s"] >= last - first - 0.05
+    prof = data["profile"]                      # --profile: one barrier wait per clock step
+    assert prof["steps"] == data["record"]["clock_ticks"] == 60
+    assert [k for k, _ in prof["barrier_wait_per_step_s"]] == list(range(60))
+    assert prof["steps_over_0.3s"] >= 1             # the ticks that waited for the solves
+    parts = prof["parts_wall_s"]
+    assert 0 < parts["mujoco"] < parts["physics_with_taps"] < prof["mission_wall_s"]
+    assert parts["barrier_wait"] <= prof["mission_wall_s"]
     png = (out / "resources.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     (out / "resources.json").unlink()
