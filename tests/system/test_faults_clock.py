@@ -16,11 +16,13 @@ import json
 import numpy as np
 import pytest
 
+from planner.config import EstimationSection
 from planner.daemon import _MAX_CATCHUP_STEPS
 from sim.faults import parse_fault
 from sim.runner import RunConfig, SitlRun
 
 TS = RunConfig().clock_period_s
+LAG_S = EstimationSection().lag_s      # the EKF runs this far behind the daemon's clock
 FWD_AT, FWD_BY = 2.0, 1.5
 BACK_AT, BACK_BY = 5.0, -1.0
 DURATION_S = 8.0
@@ -73,7 +75,7 @@ def test_a_forward_jump_beyond_the_catch_up_limit_is_handled_like_a_stall(clock_
         k = int(np.argmax(gaps))
         # the States (daemon time) jump once by the jump + one step, at the jump
         assert abs(gaps[k] - (FWD_BY + TS)) < 1e-6, gaps[k]
-        assert abs(t[k] - (FWD_AT - TS - 0.1)) < TS + 1e-6     # the EKF lags 0.1 s
+        assert abs(t[k] - (FWD_AT - TS - LAG_S)) < 1e-5   # the Clock stamps carry +1 us
         assert np.sum(gaps > 2 * TS) == 1
         # ... over which the covariance grew (1.5 s of process noise)
         assert np.trace(P[k + 1]) > np.trace(P[k])
