@@ -71,6 +71,8 @@ def report(out: str | Path, extra: dict | None = None, warmup_s: float = WARMUP_
     """Write ``resources.json`` and ``resources.png`` of ``out/resources.jsonl``; return the
     summary (``extra`` is merged into the JSON)."""
     out = Path(out)
+    if not (out / "resources.jsonl").is_file():
+        raise ValueError(f"no resources.jsonl in {out}")
     header, samples = read_samples(out / "resources.jsonl")
     summary = summarize(samples, warmup_s=warmup_s)
     data = {"header": header, "n_samples": len(samples),
