@@ -1,0 +1,192 @@
+"""planner.rejoin: a follower's leader-frame pose from a window of ranges.
+
+The scenarios are simulated independently of the module: world-frame poses of the leader,
+the rejoining follower i and a second follower j, integrated from body twists with 200 Euler
+substeps per step (not the model's ZOH formulas), ranges from world distances plus Gaussian
+noise, and the true leader-frame state from the world poses.  The neighbour's broadcast
+position carries an error drawn from its covariance and constant over the window.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from planner.model import wrap_angle
+from planner.rejoin import YAW_UNINFORMED_VAR, WindowModel, WindowRange, fix_from_ranges
+
+DT = 0.05
+K = 40                     # a 2 s window
+R_VAR = 0.03               # the SITL radio's range variance, m^2
+P_J = np.diag([0.02, 0.02, 0.03])   # the neighbour's broadcast covariance (converged EKF)
+
+
+def simulate(rng, *, own_moves=True, z_spread=True, K=K, n=3):
+    """World poses (K+1, n vehicles, 4) and the body twists of each step (K, n, 4):
+    0 the leader, 1 the rejoining follower i, 2 (and 3) other followers."""
+    poses = np.zeros((K + 1, n, 4))
+    poses[0, 0] = [0.0, 0.0, 5.0, 0.3]
+    poses[0, 1] = [2.5, 3.0, 5.0 + (2.0 if z_spread else 0.0), -0.7]   # i, the rejoining one
+    poses[0, 2] = [-3.0, 1.5, 5.0 - (1.5 if z_spread else 0.0), 1.2]   # j
+    if n > 3:
+        poses[0, 3] = [1.0, -3.5, 5.3, 2.0]
+    tw = np.zeros((K, n, 4))
+    t = np.arange(K) * DT
+    tw[:, 0] = np.stack([0.8 * np.ones(K), 0.3 * np.sin(t), 0.5 * np.cos(t) if z_spread
+                         else np.zeros(K), 0.4 * np.ones(K)], axis=1)
+    if own_moves:
+        tw[:, 1] = np.stack([0.6 * np.cos(0.7 * t), 0.5 * np.ones(K), 0.1 * np.ones(K),
+                             -0.3 * np.ones(K)], axis=1)
+    tw[:, 2] = np.stack([0.3 * np.ones(K), -0.4 * np.ones(K), np.zeros(K), 0.2 * np.ones(K)],
+                        axis=1)
+    if n > 3:
+        tw[:, 3] = np.stack([-0.2 * np.ones(K), 0.5 * np.ones(K), 0.1 * np.ones(K),
+                             -0.1 * np.ones(K)], axis=1)
+    n_sub = 200
+    h = DT / n_sub
+    for k in range(K):
+        p = poses[k].copy()
+        for _ in range(n_sub):
+            for v in range(n):
+                vx, vy, vz, w = tw[k, v]
+                c, s = math.cos(p[v, 3]), math.sin(p[v, 3])
+                p[v, 0] += h * (c * vx - s * vy)
+                p[v, 1] += h * (s * vx + c * vy)
+                p[v, 2] += h * vz
+                p[v, 3] += h * w
+        poses[k + 1] = p
+    return poses, tw
+
+
+def leader_frame(pl, pi):
+    d = pi[:3] - pl[:3]
+    c, s = math.cos(pl[3]), math.sin(pl[3])
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2],
+                     float(wrap_angle(pi[3] - pl[3]))])
+
+
+def window(rng, poses, tw, *, noise=True, anchor_bias=True, anchors=(0, 2)):
+    """The module's inputs: twists (K, 2, 4), ranges at 10 Hz per ordered pair (i-1, 1-i,
+    i-j, j-i alternating between even and odd steps) and j's broadcast positions."""
+    inputs = np.stack([tw[:, 0], tw[:, 1]], axis=1)
+    bias = {a: rng.multivariate_normal(np.zeros(3), P_J) if anchor_bias else np.zeros(3)
+            for a in anchors}
+    out = []
+    for k in range(K + 1):
+        for a in anchors:
+            if (k + (a > 0)) % 2:
+                continue
+            d = float(np.linalg.norm(poses[k, 1, :3] - poses[k, a, :3]))
+            for _ in range(2):       # d_ia and d_ai
+                z = d + (rng.normal(0.0, math.sqrt(R_VAR)) if noise else 0.0)
+                if a == 0:
+                    out.append(WindowRange(k, z, R_VAR, 0))
+                else:
+                    pos = leader_frame(poses[k, 0], poses[k, a])[:3] + bias[a]
+                    out.append(WindowRange(k, z, R_VAR, a, pos, P_J))
+    return inputs, out
+
+
+def test_the_closed_form_window_model_matches_an_independent_integration():
+    rng = np.random.default_rng(1)
+    poses, tw = simulate(rng)
+    m = WindowModel(np.stack([tw[:, 0], tw[:, 1]], axis=1), DT)
+    x0 = leader_frame(poses[0, 0], poses[0, 1])
+    for k in (1, 10, K):
+        true = leader_frame(poses[k, 0], poses[k, 1])
+        got = m.state(x0, k)
+        # 200 Euler substeps: O(h) = 2.5e-4 s steps at ~1 m/s and ~0.5 rad/s
+        assert np.linalg.norm(got[:3] - true[:3]) < 2e-3, (k, got, true)
+        assert abs(wrap_angle(got[3] - true[3])) < 1e-6
+
+
+def test_noise_free_ranges_while_moving_recover_the_pose_including_yaw():
+    rng = np.random.default_rng(2)
+    poses, tw = simulate(rng, n=4)
+    inputs, rs = window(rng, poses, tw, noise=False, anchor_bias=False, anchors=(0, 2, 3))
+    # without noise the maximum a posteriori is the truth up to the pull of the weak priors
+    # (the yaw prior's cost at the truth is 0.30): measured in the posterior's own
+    # standard deviations it is within one (a 2 s window leaves a curved valley along
+    # which 0.3 m cost 0.013: the error in metres says little; measured 0.37)
+    fix = fix_from_ranges(inputs, DT, rs, pos_prior_sigma_m=1e4)
+    true = leader_frame(poses[K, 0], poses[K, 1])
+    assert fix is not None and fix.yaw_observed
+    e_map = fix.x_map - true
+    e_map[3] = wrap_angle(e_map[3])
+    assert e_map @ np.linalg.solve(fix.P, e_map) < 1.0, (fix.x_map, true, fix.P)
+    assert abs(e_map[3]) < 0.1
+    assert fix.n_ranges == len(rs)
+    err = fix.x - true
+    err[3] = wrap_angle(err[3])
+    assert err @ np.linalg.solve(fix.P, err) < chi2.ppf(0.99, 4)
+
+
+def test_a_hovering_vehicle_gets_its_position_and_an_honest_unknown_yaw():
+    rng = np.random.default_rng(3)
+    poses, tw = simulate(rng, own_moves=False)
+    inputs, rs = window(rng, poses, tw)
+    fix = fix_from_ranges(inputs, DT, rs, yaw_guess=0.0)
+    true = leader_frame(poses[K, 0], poses[K, 1])
+    assert not fix.yaw_observed
+    # no own motion: the ranges carry no yaw information, P keeps the uniform's variance
+    assert fix.P[3, 3] == pytest.approx(YAW_UNINFORMED_VAR, rel=0.02)
+    err = fix.x[:3] - true[:3]
+    assert err @ np.linalg.solve(fix.P[:3, :3], err) < chi2.ppf(0.999, 3), (err, fix.P)
+    assert fix.pos_sigma_max_m < 1.0
+
+
+def test_a_mirror_ambiguity_shows_in_the_covariance_not_as_a_guess():
+    """All three vehicles at one height and the leader moving horizontally: the fix cannot
+    tell z from -z.  Both modes are kept; P covers the truth."""
+    rng = np.random.default_rng(4)
+    poses, tw = simulate(rng, z_spread=False)
+    inputs, rs = window(rng, poses, tw, noise=False, anchor_bias=False)
+    # the truth is at z = 0 of the leader frame: put i 1.5 m up so that +-z differ
+    poses[:, 1, 2] += 1.5
+    inputs, rs = window(rng, poses, tw, noise=False, anchor_bias=False)
+    fix = fix_from_ranges(inputs, DT, rs)
+    true = leader_frame(poses[K, 0], poses[K, 1])
+    assert fix.n_modes >= 2, fix
+    assert math.sqrt(fix.P[2, 2]) > 0.5 * abs(true[2]), fix.P
+    err = fix.x - true
+    err[3] = wrap_angle(err[3])
+    assert err @ np.linalg.solve(fix.P, err) < chi2.ppf(0.999, 4)
+
+
+@pytest.mark.parametrize("own_moves", [True, False])
+def test_with_three_anchors_the_covariance_is_not_over_confident_monte_carlo_nees(own_moves):
+    """NEES over 20 independent 2 s windows (range noise and neighbour errors redrawn) of a
+    4-vehicle swarm (anchors: the leader and two followers).  Moving: the mean NEES is
+    inside the two-sided 99 % interval of chi2(20 d) / 20, d = 4.  Hovering (d = 3, the yaw
+    is uninformed): the mean is below the upper end (measured: 1.9, i.e. conservative, the
+    sampled moments of a curved posterior are wider than its Gaussian core)."""
+    rng = np.random.default_rng(5 + own_moves)
+    poses, tw = simulate(rng, own_moves=own_moves, n=4)
+    true = leader_frame(poses[K, 0], poses[K, 1])
+    n, d = 20, (4 if own_moves else 3)
+    vals = []
+    for _ in range(n):
+        inputs, rs = window(rng, poses, tw, anchors=(0, 2, 3))
+        fix = fix_from_ranges(inputs, DT, rs)
+        err = fix.x - true
+        err[3] = wrap_angle(err[3])
+        e, P = err[:d], fix.P[:d, :d]
+        vals.append(float(e @ np.linalg.solve(P, e)))
+    mean = float(np.mean(vals))
+    lo, hi = chi2.ppf([0.005, 0.995], n * d) / n
+    assert mean <= hi, (mean, lo, hi)
+    if own_moves:
+        assert lo <= mean, (mean, lo, hi)
+
+
+def test_no_usable_range_gives_none_and_nan_never_enters():
+    inputs = np.zeros((K, 2, 4))
+    assert fix_from_ranges(inputs, DT, []) is None
+    bad = [WindowRange(3, float("nan"), R_VAR, 0), WindowRange(4, 3.0, float("nan"), 0),
+           WindowRange(5, 3.0, R_VAR, 2, np.array([np.nan, 0, 0]), P_J)]
+    assert fix_from_ranges(inputs, DT, bad) is None
+    with pytest.raises(ValueError):
+        fix_from_ranges(np.full((K, 2, 4), np.nan), DT, [WindowRange(3, 3.0, R_VAR, 0)])
