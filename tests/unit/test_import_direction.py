@@ -7,7 +7,8 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-PURE = ("model", "spline", "gramian", "metrics", "estimation", "optimize", "backend", "safety")
+PURE = ("model", "spline", "gramian", "metrics", "estimation", "optimize", "backend", "safety",
+        "rejoin")
 ALLOWED_PURE = {"numpy", "scipy", "casadi", "planner", "__future__", "dataclasses", "enum",
                 "typing", "math", "logging", "time", "functools", "collections"}
 
