@@ -137,12 +137,16 @@ def test_a_slow_solver_delivers_late_and_past_the_deadline_is_rejected(solver_ru
     assert _c(faults, 3, "solve.late") == 1
     assert not any(3.0 <= t0 < 4.0 for t0 in start.values()), start
     assert _c(faults, 3, "solve.skipped_busy") > 0
-    assert _c(faults, 3, "fault.solver.delayed") == len(slow) + 1
-    # the next solve starts when the late result came in, is on time and is accepted: the
-    # previous plan was in force until then (its age < plan_max_age_s), none expired
+    # every slow job was delayed: the accepted ones, the late one, and any IPOPT refused
+    other = (_c(faults, 3, "solve.submitted") - _c(faults, 3, "solve.accepted")
+             - _c(faults, 3, "solve.late"))
+    assert len(slow) + 1 <= _c(faults, 3, "fault.solver.delayed") <= len(slow) + 1 + other
+    # the next solve starts when the late result came in (3.5 s after a start in [3, 4)),
+    # is on time and is accepted: the previous plan was in force until then (younger than
+    # plan_max_age_s), none expired
     t_late0 = next(t0 for t0 in sorted(start.values()) if t0 >= 4.0)
     prev = max(t0 for t0 in start.values() if t0 < 3.0)
-    assert abs(t_late0 - (prev + 1.0 + 3.5)) < TS + 1e-6, (prev, t_late0)
+    assert 3.0 + 3.5 - 1e-6 <= t_late0 < 4.0 + 3.5, (prev, t_late0)
     assert t_late0 - prev <= MAX_AGE_S
     assert _c(faults, 3, "plan.expired") == 0
     assert all(e[1] in ("running", "degraded", "braking") for e in

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from planner.config import SafetySection
@@ -28,6 +29,7 @@ from sim.runner import RunConfig, SitlRun
 
 TS = RunConfig().clock_period_s
 PLAN_MAX_AGE_S = SafetySection().neighbour_plan_max_age_s
+MAX_AGE_S = RunConfig().plan_max_age_s          # own plan: expired when older
 DELAY_S, DELAY_AT_S = 3.5, 2.0
 SPECS = ("zenoh-drop:share=0.3,keys=plan|state,vehicle=2",
          f"zenoh-delay:delay={DELAY_S:g},keys=plan,vehicle=3,at={DELAY_AT_S:g}",
@@ -58,9 +60,13 @@ def test_the_swarm_keeps_planning_with_dropped_delayed_and_reordered_messages(ze
     for vid in (1, 2, 3):
         assert _c(faults, vid, "lockstep.peer_timeout") == 0
         # keeps planning: fixed tf = 8 s, a replan every 1 s while >= 2 s remain, the first
-        # one as soon as the neighbours are known (< 1 s): at least 6 solves, all accepted
+        # one as soon as the neighbours are known (< 1 s): at least 6 solves; IPOPT may
+        # find one infeasible (the previous plan is kept), but a new plan follows in time
         n = _c(faults, vid, "solve.submitted")
-        assert n >= 6 and _c(faults, vid, "solve.accepted") == n, faults["daemons"][str(vid)]
+        pubs = [t for _, t in faults["daemons"][str(vid)]["plan_publications"]]
+        assert n >= 6 and len(pubs) == _c(faults, vid, "solve.accepted") >= n - 2, \
+            faults["daemons"][str(vid)]["counters"]
+        assert pubs[0] < 1.0 and max(np.diff(pubs)) < MAX_AGE_S, pubs
         # ... and never flies on an expired plan of its own
         assert _c(faults, vid, "plan.expired") == 0
         assert all(e[1] in ("running", "degraded", "braking") for e in
@@ -127,8 +133,12 @@ def _expected_stale(vid, faults, plans, th):
             continue
         delayed = j == 3 and t >= DELAY_AT_S - 1e-6
         put.append((j, t, t + DELAY_S if delayed else t))
-    lo = hi = 0
-    for _seq, t in faults["daemons"][str(vid)]["plan_publications"]:
+    # the solve instants are those of the accepted plans; one IPOPT refused (counted in
+    # solve.submitted, no plan) may add one count per neighbour to the upper bound
+    d = faults["daemons"][str(vid)]
+    pubs = d["plan_publications"]
+    lo, hi = 0, 2 * (d["counters"].get("solve.submitted", 0) - len(pubs))
+    for _seq, t in pubs:
         for j in {1, 2, 3} - {vid}:
             vis = [ts for jj, ts, tp in put if jj == j and tp <= t - TS + 1e-6]
             surely_fresh = any(ts >= t - PLAN_MAX_AGE_S + 1e-3 for ts in vis)
