@@ -41,6 +41,7 @@ from planner.optimize import (LocalPlanner, NeighbourInfo, PlanResult, Role, cle
                               position_sigma_m)
 from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, Status, TickAck,
                                 WireError, is_fresh)
+from planner.rejoin import WindowRange, fix_from_ranges
 from planner.ports import Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort, VehicleTelemetry
 from planner.safety import RangeGuard, RangeGuardMonitor
 from planner.spline import InputSpline
@@ -54,8 +55,27 @@ _MAX_CATCHUP_STEPS = 20
 #: lockstep: wall time a tick waits for a neighbour's acknowledgement of the previous step
 #: (and the messages it names) before it goes on without them (counted)
 LOCKSTEP_PEER_TIMEOUT_S = 30.0
+#: lockstep: acknowledgements kept per neighbour (the newest steps)
+_ACKS_KEPT = 64
 #: lockstep: wall time a tick waits for the solve it submitted (the IPOPT cap bounds it)
 LOCKSTEP_SOLVE_TIMEOUT_S = 120.0
+
+# --- joining a flight in progress (docs/daemon.md, "Restart and rejoin")
+#: a neighbour's State within this long of the first tick whose trace(P) is below this share
+#: of trace(P0) means the swarm's estimators have been running for a while
+JOIN_EVIDENCE_S = 1.0
+JOIN_CONVERGED_TRACE_SHARE = 0.25
+#: the window of ranges the pose is fixed from: at least / at most this long (s); a fix is
+#: tried every JOIN_RETRY_S and accepted once its largest position sigma is below
+#: JOIN_MAX_SIGMA_M (at the longest window: whatever it is, with its honest covariance)
+JOIN_MIN_WINDOW_S = 2.0
+JOIN_MAX_WINDOW_S = 8.0
+JOIN_RETRY_S = 1.0
+JOIN_MAX_SIGMA_M = 1.0
+#: commands after a (re)join or a re-engagement change by at most this per second
+#: (linear m/s^2, yaw rad/s^2): the first setpoints continue from the vehicle's velocity
+SLEW_ACCEL_M_S2 = 1.0
+SLEW_YAW_ACCEL_RAD_S2 = 1.0
 
 
 @dataclass(frozen=True)
@@ -295,10 +315,27 @@ class Daemon:
             Kind.STATE: {}, Kind.PLAN: {}, Kind.TWIST: {}}
         self._peer_acks: dict[int, dict[int, TickAck]] = {}
         self._fences: dict[int, TickAck] = {}      # per neighbour: its ack of the last step
+        # which neighbours a tick waits for (docs/daemon.md, "Lockstep"): those whose token
+        # is up and that acknowledged since it (re)appeared, or were up at this daemon's
+        # first step and never went; one that times out is waited for after its next ack
+        self._present_at_start: frozenset[int] | None = None
+        self._acked_since_up: set[int] = set()
+        self._went_away: set[int] = set()
         self._fence_state_t = -1.0                 # what this daemon published (own fences)
         self._fence_twist_t = -1.0
         self._fence_plan_seq = 0
         self._engagement_ok = False
+        # joining a flight in progress: "undecided" until the first ticks say (followers)
+        self._join_state = "normal" if self.is_leader else "undecided"
+        self._t_first: float | None = None
+        self._join_evidence: str | None = None
+        self._nbr_planning_since: dict[int, float] = {}   # neighbour -> its first plan (est.)
+        self._nbr_plan_end = -math.inf                    # latest end of a neighbour's plan
+        self._join_win: dict | None = None
+        self.join_fix = None                              # the accepted planner.rejoin.RangeFix
+        self._slew_u: np.ndarray | None = None            # rate-limited command (active if set)
+        self._slew_t: float | None = None
+        self._slew_until_joined = False
         on_message = getattr(bus, "on_message", None)
         if callable(on_message):
             on_message(self._on_plan_received, kinds=[Kind.PLAN])
@@ -416,7 +453,8 @@ class Daemon:
             if isinstance(msg, TickAck):
                 acks = self._peer_acks.setdefault(vid, {})
                 acks[msg.step] = msg
-                for k in [k for k in acks if k < msg.step - 8]:
+                self._acked_since_up.add(vid)
+                for k in [k for k in acks if k < msg.step - _ACKS_KEPT]:
                     del acks[k]
             else:
                 self._peer_hist[msg.kind].setdefault(
@@ -439,17 +477,47 @@ class Daemon:
     def _sync_peers(self, step: int, stop: threading.Event) -> None:
         """Lockstep: before the tick of ``step``, wait for every neighbour's TickAck of
         ``step - 1`` and the messages it names; the tick then uses exactly those (nothing a
-        faster neighbour has published since: :meth:`_peer_latest`)."""
-        if step == 0:
+        faster neighbour has published since: :meth:`_peer_latest`).
+
+        Waited for: a neighbour whose liveliness token is up and that has acknowledged a
+        step since its token (re)appeared, or that was up at this daemon's first step and
+        never went away (the swarm's start, before anyone acknowledged).  A neighbour whose
+        token goes is no longer waited for; one that comes back, or that stalled past
+        ``LOCKSTEP_PEER_TIMEOUT_S`` (counted, once), is waited for again after its next
+        acknowledgement.  A neighbour that has acknowledged a later step is past this one
+        (this daemon is catching up, e.g. after SIGCONT): not waited for; its fence is its
+        newest acknowledgement not after ``step - 1``, else its oldest one kept."""
+        if step == 0 and self._present_at_start is not None:
             return
         peers = [v for v in self.config.swarm.vehicle_ids if v != self.vehicle_id]
+        has_alive = hasattr(self.bus, "alive")
+
+        def alive_now() -> frozenset:
+            return frozenset(self.bus.alive()) if has_alive else frozenset(peers)
+        with self._peer_cond:
+            if self._present_at_start is None:
+                self._present_at_start = alive_now()
+            if step == 0:
+                return
+
+        def waited(v, alive) -> bool:    # caller holds the lock
+            if v not in alive:
+                if v in self._acked_since_up or v in (self._present_at_start or ()):
+                    self._went_away.add(v)
+                self._acked_since_up.discard(v)
+                return False
+            return v in self._acked_since_up or (
+                v in self._present_at_start and v not in self._went_away)
 
         def missing(alive) -> list[int]:   # caller holds the lock
             out = []
             for v in peers:
-                ack = self._peer_acks.get(v, {}).get(step - 1)
+                if not waited(v, alive):
+                    continue
+                acks = self._peer_acks.get(v, {})
+                ack = acks.get(step - 1)
                 if ack is None:
-                    if v in alive or self._peer_acks.get(v):
+                    if not acks or max(acks) < step - 1:
                         out.append(v)
                 elif not self._have_fenced(v, ack):
                     out.append(v)
@@ -457,16 +525,19 @@ class Daemon:
         deadline = time.monotonic() + LOCKSTEP_PEER_TIMEOUT_S
         with self._peer_cond:
             while not stop.is_set():
-                alive = self.bus.alive() if hasattr(self.bus, "alive") else frozenset(peers)
-                late = missing(alive)
+                late = missing(alive_now())
                 if not late:
                     break
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self._counters["lockstep.peer_timeout"] += 1
+                    for v in late:       # not waited for again until it acknowledges
+                        self._acked_since_up.discard(v)
+                        self._went_away.add(v)
                     log.warning("lockstep step %d: no acknowledgement of step %d (or its "
-                                "messages) from %s after %.0f s; going on without", step,
-                                step - 1, late, LOCKSTEP_PEER_TIMEOUT_S)
+                                "messages) from %s after %.0f s; going on without them until "
+                                "they acknowledge again", step, step - 1, late,
+                                LOCKSTEP_PEER_TIMEOUT_S)
                     break
                 self._peer_cond.wait(min(left, 0.05))
             for v in peers:
@@ -474,6 +545,9 @@ class Daemon:
                 older = [k for k in acks if k <= step - 1]
                 if older:
                     self._fences[v] = acks[max(older)]
+                elif acks and v not in self._fences:
+                    self._fences[v] = acks[min(acks)]
+                    self._counters["lockstep.fence_newer"] += 1
 
     @staticmethod
     def _order(m) -> float:
@@ -593,6 +667,12 @@ class Daemon:
     def _on_plan_received(self, msg) -> None:
         if isinstance(msg, Plan):
             self._plan_seen[msg.vehicle_id] = (msg.seq, self.clock.now_s())
+            # when it started planning, at the latest (a replan every T_r at most)
+            since = msg.t_start_s - (msg.seq - 1) * self.config.planner.replan_period_s
+            old = self._nbr_planning_since.get(msg.vehicle_id)
+            if old is None or since < old:
+                self._nbr_planning_since[msg.vehicle_id] = since
+            self._nbr_plan_end = max(self._nbr_plan_end, msg.t_start_s + msg.duration_s)
 
     # ------------------------------------------------------------------ one step
     def tick(self) -> DaemonSnapshot:
@@ -608,6 +688,10 @@ class Daemon:
         t_sample = now - (tel.velocity_age_s if math.isfinite(tel.velocity_age_s) else 0.0)
         if not self._ekf_threaded:
             self._own_hist.append((min(t_sample, now), u_own))
+        if self._t_first is None:
+            self._t_first = now
+        if self._join_state == "undecided":
+            self._join_decide(now, tel)
         if not tel.link_alive:
             self._counters["link.not_alive_ticks"] += 1
         elif not self._stream_started:
@@ -634,7 +718,8 @@ class Daemon:
         self._neighbours = tuple(sorted(neighbours))
         self._collect_solve(now)
         self._guard_step(now)
-        if tel.link_alive and neighbours and now >= self._next_replan_s and not self._plan_is_final:
+        if tel.link_alive and neighbours and now >= self._next_replan_s and not self._plan_is_final \
+                and self._join_state != "joining":
             self._submit_solve(now, nbr_states, neighbours)
         self._command(now, tel, bool(neighbours))
         self._health = self._compute_health(now, tel, bool(neighbours), clock_ok)
@@ -702,9 +787,15 @@ class Daemon:
     def _estimate(self, now: float, u_own: np.ndarray) -> None:
         ts = self.config.estimation.ts_s
         target = now - self.config.estimation.lag
-        if self.ekf is None:
+        joining = self._join_state == "joining"
+        if joining and self._join_win is None:
+            # joining a flight in progress: forget the take-off prior, collect a window
+            self.ekf, self._est = None, None
+            self._join_win = {"t0": target, "t": target, "inputs": [], "ranges": [],
+                              "next_try": target + JOIN_MIN_WINDOW_S}
+            self._range_buf = [r for r in self._range_buf if r.t_s >= target]
+        if self.ekf is None and not joining:
             self.ekf = DecentralizedEKF(self.index, self._x0, None, self._est_cfg, t0_s=target)
-        ekf = self.ekf
         # buffer the ranges that involve us
         for r in self.ranges.drain_ranges():
             if self.vehicle_id not in (r.measurer_id, r.peer_id):
@@ -716,6 +807,10 @@ class Daemon:
             self._note_own_range(r)
             self._range_buf.append(r)
         self._record_states(now)
+        if joining:
+            self._join_step(now, u_own)
+            return
+        ekf = self.ekf
         steps = int(math.floor((target - ekf.t_s) / ts + 1e-9))
         if steps <= 0:
             return
@@ -736,8 +831,134 @@ class Daemon:
             self._update_ranges(ekf, now)
         x_hat, P = ekf.x_hat_i, _sym(ekf.P_i)
         self._est = (ekf.t_s, x_hat, P)      # one atomic assignment: what the loop reads
+        if self._join_state == "undecided" and self._join_evidence is not None:
+            # a flight may be in progress (the vehicle's armed state is not known yet):
+            # the take-off prior is not published for neighbours to use
+            self._counters["join.state_withheld"] += 1
+            return
         if self._publish(self.bus.publish_state, State(self.vehicle_id, ekf.t_s, x_hat, P)):
             self._fence_state_t = ekf.t_s
+
+    # -- joining a flight in progress
+    def _join_decide(self, now: float, tel: VehicleTelemetry) -> None:
+        """Is this follower joining a flight in progress (docs/daemon.md, "Restart and
+        rejoin")?  Yes if its vehicle reports armed and either a neighbour's State within
+        JOIN_EVIDENCE_S of the first tick shows a converged estimate (trace(P) below
+        JOIN_CONVERGED_TRACE_SHARE of trace(P0)) or a neighbour has been planning since
+        T_r before the first tick.  No if the vehicle reports disarmed, or no evidence came
+        within 2 T_r + a status period of the first tick."""
+        t_first = self._t_first
+        t_r = self.config.planner.replan_period_s
+        if self._join_evidence is None and now <= t_first + JOIN_EVIDENCE_S:
+            p0_tr = float(np.trace(self._est_cfg.p0()))
+            for j, st in sorted(self._fresh_states(now).items()):
+                tr = float(np.trace(np.asarray(st.P, dtype=float)))
+                if j != self.vehicle_id and tr < JOIN_CONVERGED_TRACE_SHARE * p0_tr:
+                    self._join_evidence = f"neighbour {j}'s estimate has converged (trace(P) {tr:.3f})"
+                    break
+        if self._join_evidence is None:
+            for j, since in sorted(self._nbr_planning_since.items()):
+                if since < t_first - t_r:
+                    self._join_evidence = f"neighbour {j} has been planning since t = {since:.2f} s"
+                    break
+        if not tel.link_alive:
+            return                      # the armed state is not known yet
+        if tel.armed is False:
+            self._join_state = "normal"
+            return
+        if tel.armed and self._join_evidence is not None:
+            self._join_state = "joining"
+            self._counters["join.started"] += 1
+            # the first setpoints continue from what the vehicle does now
+            self._slew_u, self._slew_t = self._own_twist(tel).copy(), now
+            self._slew_until_joined = True
+            log.warning("joining a flight in progress (vehicle armed; %s): hovering while the "
+                        "estimate is fixed from ranges", self._join_evidence)
+            return
+        if now > t_first + 2.0 * t_r + self.config.daemon.status_period_s:
+            self._join_state = "normal"
+
+    def _join_step(self, now: float, u_own: np.ndarray) -> None:
+        """Joining: extend the window of inputs and ranges to the EKF's grid time, and try
+        a fix (planner.rejoin) every JOIN_RETRY_S once it is JOIN_MIN_WINDOW_S long; the
+        EKF starts from the accepted fix with its covariance."""
+        w = self._join_win
+        ts = self.config.estimation.ts_s
+        target = now - self.config.estimation.lag
+        steps = int(math.floor((target - w["t"]) / ts + 1e-9))
+        if steps <= 0:
+            return
+        self._record_twist()
+        est = self.config.estimation
+        tol = self._est_cfg.tolerance_s
+        r_var = float(self._est_cfg.r_m2)
+        for _ in range(steps):
+            mid = w["t"] + 0.5 * ts
+            u_i = self._input_at(self._own_hist, mid, self.config.safety.telemetry_max_age_s)
+            w["inputs"].append(np.stack([self._twist_for(mid, est), u_own if u_i is None else u_i]))
+            w["t"] += ts
+            k = len(w["inputs"])
+            use, keep = [], []
+            for r in self._range_buf:
+                if r.t_s < w["t"] - tol:
+                    self._counters["range.rejected.too_old"] += 1
+                elif r.t_s <= w["t"] + tol:
+                    use.append(r)
+                else:
+                    keep.append(r)
+            self._range_buf = keep[-1000:]
+            for r in sorted(use, key=lambda r: (r.t_s, r.measurer_id, r.peer_id)):
+                other = r.peer_id if r.measurer_id == self.vehicle_id else r.measurer_id
+                j = self.config.swarm.index_of(other)
+                d = float(r.distance_m)
+                if not math.isfinite(d):
+                    self._counters["range.rejected.non_finite"] += 1
+                    continue
+                if j == 0:
+                    w["ranges"].append(WindowRange(k, d, r_var, 0))
+                    continue
+                st = self._state_near(other, w["t"])
+                if st is None:
+                    self._counters["range.rejected.no_neighbour_state"] += 1
+                    continue
+                w["ranges"].append(WindowRange(k, d, r_var, j, np.asarray(st.x_hat, float)[:3],
+                                               np.asarray(st.P, float)[:3, :3]))
+        dur = w["t"] - w["t0"]
+        if dur + 1e-9 < JOIN_MIN_WINDOW_S or w["t"] + 1e-9 < w["next_try"]:
+            return
+        w["next_try"] = w["t"] + JOIN_RETRY_S
+        self._counters["join.attempts"] += 1
+        try:
+            fix = fix_from_ranges(np.asarray(w["inputs"]), ts, w["ranges"],
+                                  Q_step=self._est_cfg.q_robot(ts), seed=self.vehicle_id)
+        except (ValueError, np.linalg.LinAlgError):
+            log.exception("join: fix from ranges failed")
+            fix = None
+        longest = dur + 1e-9 >= JOIN_MAX_WINDOW_S
+        if fix is None:
+            if longest:      # nothing usable in the longest window: start a new one
+                self._counters["join.window_restarts"] += 1
+                self._join_win = None
+            return
+        if fix.pos_sigma_max_m > JOIN_MAX_SIGMA_M and not longest:
+            return
+        self.join_fix = fix
+        self.ekf = DecentralizedEKF(self.index, fix.x, fix.P, self._est_cfg, t0_s=w["t"])
+        x_hat, P = self.ekf.x_hat_i, _sym(self.ekf.P_i)
+        self._est = (w["t"], x_hat, P)
+        pc = self.config.planner
+        if pc.horizon_mode == "fixed_tf" and math.isfinite(self._nbr_plan_end):
+            self._mission_start_s = self._nbr_plan_end - pc.horizon_s   # the swarm's end
+        self._join_win = None
+        self._slew_until_joined = False
+        self._join_state = "joined"
+        self._counters["join.fixed"] += 1
+        log.warning("joined: estimate fixed from %d ranges over %.1f s: x %s, position sigma "
+                    "<= %.2f m, yaw sigma %.2f rad (%d mode(s))", fix.n_ranges, dur,
+                    np.round(fix.x, 2).tolist(), fix.pos_sigma_max_m, math.sqrt(fix.P[3, 3]),
+                    fix.n_modes)
+        if self._publish(self.bus.publish_state, State(self.vehicle_id, w["t"], x_hat, P)):
+            self._fence_state_t = w["t"]
 
     def _update_ranges(self, ekf: DecentralizedEKF, now: float) -> None:
         tol = self._est_cfg.tolerance_s
@@ -1005,6 +1226,11 @@ class Daemon:
             self._mode = Mode.HOLDING   # latched: the autopilot's failsafe has the vehicle
             return
         zero = np.zeros(4)
+        if self._join_state == "joining":
+            self._counters["join.hover_ticks"] += 1
+            self._mode = Mode.INIT      # starting: no estimate yet (docs/daemon.md)
+            self._send(zero, now)
+            return
         if self._clock_stuck:
             # no time has passed that we can tell: no plan can be evaluated for it (the
             # vehicle would fly its last velocity blind), so zero velocity until it does
@@ -1018,7 +1244,7 @@ class Daemon:
                 # plan says, until the range clears (a replan has been brought forward)
                 self._counters["guard.brake_ticks"] += 1
                 self._mode = Mode.BRAKING
-                self._send(zero, now)
+                self._send(zero, now, slew=False)
                 return
             if have_neighbours:
                 u = self.plan.evaluate(now)[0]
@@ -1026,7 +1252,7 @@ class Daemon:
                 u = np.clip(u, lo, hi)
                 degraded = not self._solver_ok or (not self.is_leader and not self._ranges_ok(now))
                 self._mode = Mode.DEGRADED if degraded else Mode.RUNNING
-                self._send(u, now)
+                self._send(u, now, release=True)
             else:
                 self._counters["command.no_neighbours_ticks"] += 1
                 self._mode = Mode.WAITING
@@ -1043,10 +1269,10 @@ class Daemon:
         dt = now - self._expired_since
         if dt < sf.brake_s:
             self._mode = Mode.BRAKING
-            self._send(zero, now)
+            self._send(zero, now, slew=False)
         elif dt < sf.brake_s + sf.hold_s or sf.after_hold == "hold":
             self._mode = Mode.HOLDING
-            self._send(zero, now)
+            self._send(zero, now, slew=False)
         else:
             self._mode = Mode.HOLDING
             self.link.stop_stream()
@@ -1055,12 +1281,42 @@ class Daemon:
             log.error("plan expired for %.1f s: setpoint stream stopped; autopilot failsafe "
                       "takes over", dt)
 
-    def _send(self, u: np.ndarray, now: float) -> None:
-        self._last_cmd = np.asarray(u, dtype=float)
+    def _send(self, u: np.ndarray, now: float, slew: bool = True, release: bool = False) -> None:
+        u = np.asarray(u, dtype=float)
+        if self._slew_u is not None:
+            if slew:
+                u = self._slewed(u, now, release)
+            else:                      # a brake is never delayed; the limiter follows it
+                self._slew_u, self._slew_t = u.copy(), now
+        self._last_cmd = u
         try:
             self.link.update_setpoint(tuple(float(v) for v in u[:3]), float(u[3]), now)
         except ValueError:
             self._counters["command.rejected"] += 1
+
+    def _slewed(self, u: np.ndarray, now: float, release: bool) -> np.ndarray:
+        """Rate-limit the command (after a join or a re-engagement): at most
+        SLEW_ACCEL_M_S2 (linear, as a vector) and SLEW_YAW_ACCEL_RAD_S2 (yaw rate) of change
+        per second of the daemon's clock (ticks that catch up after a stall change nothing
+        more); off again once it has caught up with a plan's command
+        (``release``; not while joining or hovering before the first plan)."""
+        ts = max(0.0, now - self._slew_t) if self._slew_t is not None else \
+            self.config.estimation.ts_s
+        self._slew_t = now
+        d = u - self._slew_u
+        lim = SLEW_ACCEL_M_S2 * ts
+        n = float(np.linalg.norm(d[:3]))
+        if n > lim:
+            d[:3] *= lim / n
+        d[3] = float(np.clip(d[3], -SLEW_YAW_ACCEL_RAD_S2 * ts, SLEW_YAW_ACCEL_RAD_S2 * ts))
+        self._slew_u = self._slew_u + d
+        out = self._slew_u.copy()
+        if release and not self._slew_until_joined and np.max(np.abs(out - u)) < 1e-9:
+            self._slew_u = None
+            self._counters["slew.caught_up"] += 1
+        else:
+            self._counters["slew.limited_ticks"] += 1
+        return out
 
     def _engage_tick(self) -> None:
         """Lockstep: one step of the engagement (stream warm-up, OFFBOARD, arm), sent in

@@ -88,6 +88,11 @@ _SPHERE = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0,
                     [1, 1, 1], [1, 1, -1], [1, -1, 1], [1, -1, -1], [-1, 1, 1], [-1, 1, -1],
                     [-1, -1, 1], [-1, -1, -1]], dtype=float)
 _SPHERE /= np.linalg.norm(_SPHERE, axis=1)[:, None]
+# turned off the axes: a start in a symmetry plane of the problem (all vehicles at one
+# height: z -> -z) stays on the saddle there, the gradient across it being zero
+_c, _s = math.cos(0.3), math.sin(0.3)
+_SPHERE = _SPHERE @ np.array([[1, 0, 0], [0, _c, -_s], [0, _s, _c]]) @ \
+    np.array([[_c, 0, _s], [0, 1, 0], [-_s, 0, _c]])
 
 
 @dataclass(frozen=True)
@@ -118,9 +123,9 @@ class RangeFix:
     P_start: np.ndarray
     cost: float            # sum of squared whitened residuals of the best mode
     n_ranges: int
-    n_modes: int           # local minima merged into the moments
+    n_modes: int           # local minima found (near-duplicates merged)
     yaw_observed: bool     # P_start[3, 3] well below YAW_UNINFORMED_VAR
-    ess: float = 0.0       # effective sample size of the importance sampling (start)
+    ess: float = 0.0       # effective number of modes (1 / sum of squared mode weights)
     x_map: np.ndarray | None = None   # the best local minimum, at the window's end
 
     @property
@@ -387,33 +392,42 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
             full.append((th[:4].copy(), np.linalg.inv(J.T @ J)[:4, :4]))
         except np.linalg.LinAlgError:
             pass
-    samples, logq = _t_mixture(rng, [(th, 4.0 * C) for th, C in full], n_samples)
-    w_is, x_end_s, x0_s = _weights(samples, logq, ref_yaw=kept[0][1][3])
-    mean0 = w_is @ x0_s
-    C0 = _wcov(w_is, x0_s, mean0)
-    ess = float(1.0 / np.sum(w_is ** 2))
-    # then an ensemble sampler (affine-invariant stretch moves: it follows the curved
-    # valleys of range problems, e.g. the circle about the axis through two anchors, which
-    # an importance sampler around the modes misses) started from the weighted samples
-    walkers = x0_s[rng.choice(len(x0_s), size=n_walkers, p=w_is)]
-    walkers = walkers + 1e-3 * rng.standard_normal(walkers.shape)
-    lp = log_post(walkers)
-    half = n_walkers // 2
-    chain = []
-    for it in range(n_steps):
-        for sl, other in ((slice(0, half), slice(half, None)), (slice(half, None), slice(0, half))):
-            x_s, x_o = walkers[sl], walkers[other]
-            zz = ((_STRETCH - 1.0) * rng.random(len(x_s)) + 1.0) ** 2 / _STRETCH
-            prop = x_o[rng.integers(len(x_o), size=len(x_s))]
-            cand = prop + zz[:, None] * (x_s - prop)
-            lp_c = log_post(cand)
-            acc = np.log(rng.random(len(x_s))) < (walkers.shape[1] - 1) * np.log(zz) + lp_c - lp[sl]
-            x_s[acc] = cand[acc]
-            lp[sl][acc] = lp_c[acc]
-        if it >= n_steps // 3:
-            chain.append(walkers.copy())
-    samples = np.concatenate(chain)
-    w_is, x_end_s, x0_s = _weights(samples, log_post(samples), ref_yaw=kept[0][1][3])
+    # the modes' masses: the Laplace approximation (an importance sampler's weights were
+    # dominated by single tail samples: effective sample sizes of 1-6 measured)
+    lap = np.array([-0.5 * c + 0.5 * np.linalg.slogdet(C)[1]
+                    for (c, _, _), (_, C) in zip(kept, full)])
+    masses = np.exp(lap - lap.max())
+    masses /= masses.sum()
+    ess = float(1.0 / np.sum(masses ** 2))
+    parts, part_w = [], []
+    for m in np.flatnonzero(masses > 1e-3 * masses.max()):
+        th_m, C_m = full[m]
+        walkers = th_m + rng.standard_normal((n_walkers, 4)) @ np.linalg.cholesky(C_m).T
+        lp = log_post(walkers)
+        half = n_walkers // 2
+        chain = []
+        for it in range(n_steps):
+            for sl, other in ((slice(0, half), slice(half, None)),
+                              (slice(half, None), slice(0, half))):
+                x_s, x_o = walkers[sl], walkers[other]
+                zz = ((_STRETCH - 1.0) * rng.random(len(x_s)) + 1.0) ** 2 / _STRETCH
+                prop = x_o[rng.integers(len(x_o), size=len(x_s))]
+                cand = prop + zz[:, None] * (x_s - prop)
+                lp_c = log_post(cand)
+                acc = np.log(rng.random(len(x_s))) < \
+                    (walkers.shape[1] - 1) * np.log(zz) + lp_c - lp[sl]
+                x_s[acc] = cand[acc]
+                lp[sl][acc] = lp_c[acc]
+            if it >= n_steps // 3:
+                chain.append(walkers.copy())
+        c = np.concatenate(chain)
+        parts.append(c)
+        part_w.append(np.full(len(c), masses[m] / len(c)))
+    samples = np.concatenate(parts)
+    wts = np.concatenate(part_w)
+    wts /= wts.sum()
+    lp_all = log_post(samples)
+    w_is, x_end_s, x0_s = _weights(samples, lp_all - np.log(wts), ref_yaw=kept[0][1][3])
     mean0 = w_is @ x0_s
     P0 = _wcov(w_is, x0_s, mean0)
     ref = float(mean0[3])

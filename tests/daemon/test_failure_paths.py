@@ -188,9 +188,14 @@ def test_failed_solves_keep_the_last_plan_while_valid_then_brake_hold_and_stop(r
                                cfg.planner.objective_enum)
     d = rig.daemon(2, cfg, veh, "fail", planner=planner)
     assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0)
-    first = d.plan
     assert observer.wait_until(lambda: observer.latest_plan(2) is not None, WAIT_S)
     planner.failing = True     # from now on every solve fails (fault injection)
+    # a solve started before the switch may still succeed (replans are on the grid k T_r,
+    # so the second can follow the first closely): the last good plan is the one in force
+    # once the worker is idle
+    assert d.worker.wait_idle(30.0)
+    time.sleep(0.2)            # the loop takes the result at its next tick
+    first = d.plan
     ok = wait(lambda: (leader.twist() or True)
               and d.counters().get("solve.failed", 0) >= 1, 30.0)
     assert ok, (d.mode, d.counters(), d.plan, time.time())

@@ -1,0 +1,151 @@
+"""The lockstep sync under faults (docs/daemon.md, "Lockstep"): which neighbours a tick
+waits for follows their Zenoh liveliness and their acknowledgements.
+
+Real parts: a lockstep daemon (vehicle 2) against a scripted MAVLink vehicle over UDP
+loopback, real Zenoh sessions; the simulator publishes Clock steps and waits for the
+daemon's TickAck of each (sim.clock.TickBarrier); the neighbour (vehicle 1) is a real
+PeerBus that publishes TickAcks (or not) and whose session is closed and reopened: its
+liveliness token goes and comes back.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+import planner.daemon as daemon_mod
+from flight.link import LinkConfig, SetpointStreamer, StreamerConfig, VehicleLink
+from planner.daemon import Daemon
+from planner.daemon_cli import FlightLinkAdapter
+from planner.peers import PeerBus, TickAck
+from planner.ports import LockstepClock
+from sim.clock import ClockPublisher, TickBarrier
+from tests.daemon.helpers import TrackingVehicle, WAIT_S
+from tests.daemon.test_failure_paths import config, wait
+
+TS = 0.05
+#: a tick that waits shows no acknowledgement for this long (a free tick takes ~10-50 ms
+#: here, under load up to a few hundred)
+WAITS_S = 1.0
+
+
+class Lockstep:
+    def __init__(self, rig, swarm):
+        self.rig, self.swarm = rig, swarm
+        cfg = config()
+        self.veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+        self.sim = rig.bus(swarm, None)
+        self.barrier = TickBarrier((2,))
+        self.sim.on_message(self.barrier.on_message, kinds=TickBarrier.kinds)
+        self.peer = self.open_peer()               # up before the daemon: the swarm's start
+        bus = rig.bus(swarm, 2, leader_id=1)
+        clock = LockstepClock(bus)
+        host, port = self.veh.address
+        link = VehicleLink(LinkConfig(connection=f"udpout:{host}:{port}", target_system=2,
+                                      link_timeout_s=1.0), clock=clock.now_s).connect()
+        rig.stack.callback(link.close)
+        streamer = SetpointStreamer(link, StreamerConfig(rate_hz=20.0, tick_driven=True))
+        self.d = Daemon(2, cfg, link=FlightLinkAdapter(link, streamer, lockstep=True), bus=bus,
+                        ranges=bus, clock=clock, lockstep=True)
+        self.d.start(wait_ready_s=30.0)
+        assert wait(lambda: 2 in self.sim.alive() and 1 in bus.alive())
+        self.bus = bus
+        self.pub = ClockPublisher(self.sim, TS)
+        stop = threading.Event()
+        th = threading.Thread(target=self.d.run, args=(stop,), daemon=True)
+        th.start()
+        rig.stack.callback(lambda: (stop.set(), th.join(10.0)))
+
+    def open_peer(self) -> PeerBus:
+        return self.rig.bus(self.swarm, 1, leader_id=1)
+
+    def ack(self, step):
+        self.peer.publish_tick(TickAck(1, step, step * TS + 1e-6, -1.0, -1.0, 0))
+
+    def clock(self, step):
+        self.pub.publish(step * TS)
+
+    def acked(self, step, timeout=WAIT_S) -> bool:
+        return self.barrier.wait_all(step, timeout)
+
+    def step(self, k, peer_acks=True):
+        """Clock k, the daemon's ack of it, then (optionally) the neighbour's."""
+        self.clock(k)
+        assert self.acked(k), (k, self.barrier.steps(), self.d.counters())
+        if peer_acks:
+            self.ack(k)
+
+
+def test_a_neighbour_whose_token_goes_is_not_waited_for_and_is_again_once_back_and_acked(rig):
+    ls = Lockstep(rig, "lsfault1")
+    for k in range(5):
+        ls.step(k)
+    # alive, acknowledged before: its acknowledgement of step 5 is waited for
+    ls.step(5, peer_acks=False)
+    ls.clock(6)
+    assert not ls.acked(6, WAITS_S)
+    ls.ack(5)
+    assert ls.acked(6)
+    ls.ack(6)
+    # its session closes (SIGKILL on hardware: the token goes): no wait, step after step
+    ls.peer.close()
+    assert wait(lambda: 1 not in ls.bus.alive())
+    for k in range(7, 13):
+        ls.step(k, peer_acks=False)
+    # it comes back (a restarted daemon): not waited for until it has acknowledged a step
+    ls.peer = ls.open_peer()
+    assert wait(lambda: 1 in ls.bus.alive())
+    ls.step(13)
+    ls.step(14, peer_acks=False)      # acknowledged 13: waited for again from step 15 on
+    ls.clock(15)
+    assert not ls.acked(15, WAITS_S)
+    ls.ack(14)
+    assert ls.acked(15)
+    c = ls.d.counters()
+    assert c.get("lockstep.peer_timeout", 0) == 0 and c.get("tick.errors", 0) == 0, c
+
+
+def test_a_stalled_neighbour_costs_one_timeout_not_one_per_step(rig, monkeypatch):
+    monkeypatch.setattr(daemon_mod, "LOCKSTEP_PEER_TIMEOUT_S", 1.5)
+    ls = Lockstep(rig, "lsfault2")
+    for k in range(3):
+        ls.step(k)
+    # alive but silent (SIGSTOP, or a hung tick): step 3 waits out the timeout once ...
+    ls.step(3, peer_acks=False)
+    ls.clock(4)
+    assert not ls.acked(4, 1.0)
+    assert ls.acked(4, WAIT_S)
+    assert ls.d.counters().get("lockstep.peer_timeout", 0) == 1
+    # ... and the next steps do not wait for it at all
+    for k in range(5, 12):
+        ls.clock(k)
+        assert ls.acked(k, 1.0), (k, ls.d.counters())
+    assert ls.d.counters().get("lockstep.peer_timeout", 0) == 1
+    # it acknowledges again: waited for again
+    ls.ack(11)
+    ls.step(12, peer_acks=False)
+    ls.clock(13)
+    assert not ls.acked(13, WAITS_S)
+    ls.ack(12)
+    assert ls.acked(13)
+    assert ls.d.counters().get("lockstep.peer_timeout", 0) == 1
+
+
+def test_a_daemon_behind_its_neighbours_does_not_wait_for_pruned_acknowledgements(rig):
+    """The post-SIGCONT race: the daemon takes a step whose neighbour acknowledgement it no
+    longer keeps (the neighbour is 100 steps ahead): the neighbour is past that step."""
+    ls = Lockstep(rig, "lsfault3")
+    for k in range(3):
+        ls.step(k)
+    for k in range(3, 100):            # the neighbour races ahead (its acks of 3..99)
+        ls.ack(k)
+    assert wait(lambda: ls.sim.latest_ticks().get(1) is not None
+                and ls.sim.latest_ticks()[1].step == 99)
+    ls.clock(3)
+    assert ls.acked(3, 5.0), ls.d.counters()
+    assert ls.d.counters().get("lockstep.peer_timeout", 0) == 0
+
+
+if __name__ == "__main__":   # pragma: no cover
+    pytest.main([__file__, "-q"])

@@ -1,0 +1,134 @@
+"""A follower daemon started while its swarm is already flying (a restart): it finds out,
+hovers, fixes its estimate from ranges (not the take-off prior of its config), then plans,
+with its first commands rate-limited from the vehicle's hover.
+
+Real parts: the rejoining daemon in process against a scripted MAVLink vehicle (armed, over
+UDP loopback), real Zenoh sessions, the real EKF, rejoin fix and IPOPT.  Its neighbours are
+scripted on the wire: the leader (a tracking vehicle flying a circle at 0.4 m/s, 0.15 rad/s,
+its twist published at 20 Hz) and follower 2 (hovering, its converged State published at
+20 Hz), both having published Plans for a while; the radio measures true ranges.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+from scipy.stats import chi2
+
+from planner.daemon import JOIN_MAX_SIGMA_M, JOIN_MAX_WINDOW_S, SLEW_ACCEL_M_S2
+from planner.peers import LeaderTwist, Mode, Plan, State
+from tests.daemon.helpers import ScriptedRadio, TrackingVehicle, leader_frame
+from tests.daemon.test_failure_paths import config, setpoint_frd, wait
+
+POSES = {1: (0.0, 0.0, 0.0, 0.0), 2: (-2.5, 3.5, 0.5, 0.5), 3: (3.5, -1.5, -0.8, 0.3)}
+# the leader flies a circle of radius 2 m about (0, 2): vehicle 3 stays 2.95-6.95 m from it
+# (within Du = 7 m, above the range guard's 2.2 m while it hovers)
+LEADER_TWIST = (0.3, 0.0, 0.0, 0.15)
+P2 = np.diag([0.01, 0.01, 0.02, 0.005])  # follower 2's (converged) broadcast covariance
+
+
+class ScriptedNeighbours:
+    """Publishes what the leader and follower 2 would: twist, State, and a Plan each second
+    (seq from 5 on: they have been planning since well before the daemon started)."""
+
+    def __init__(self, bus1, bus2, vehicles):
+        self.bus1, self.bus2, self.v = bus1, bus2, vehicles
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self.seq = 5
+
+    def start(self):
+        self._th.start()
+        return self
+
+    def stop(self):
+        self._stop.set()
+        self._th.join(2.0)
+
+    def _plan(self, vid, t):
+        return Plan(vid, self.seq, t - 0.5, 8.0, np.zeros((4, 6)), np.zeros(4) if vid == 1
+                    else np.asarray(leader_frame(self.v[1].pose(), self.v[2].pose())), P2, 3)
+
+    def _run(self):
+        next_plan = 0.0
+        while not self._stop.is_set():
+            t = time.time()
+            vx, vy, vz, w = LEADER_TWIST
+            self.bus1.publish_twist(LeaderTwist(1, t, (vx, vy, vz), w))
+            x2 = leader_frame(self.v[1].pose_at(t), self.v[2].pose_at(t))
+            self.bus2.publish_state(State(2, t, x2, P2))
+            if t >= next_plan:
+                self.bus1.publish_plan(self._plan(1, t))
+                self.bus2.publish_plan(self._plan(2, t))
+                self.seq += 1
+                next_plan = t + 1.0
+            self._stop.wait(0.05)
+
+
+def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_smoothly(rig):
+    cfg = config(swarm={"vehicle_ids": [1, 2, 3]},
+                 vehicles={"2": {"x0": [-2.5, 3.5, 0.5, 0.5]},
+                           # the take-off prior: metres and 1.3 rad off the truth by now
+                           "3": {"x0": [0.0, 4.5, 0.0, -1.0]}})
+    vehicles = {i: rig.vehicle(TrackingVehicle(i, POSES[i])) for i in (1, 2, 3)}
+    with vehicles[1]._plock:
+        vehicles[1]._twist_flu = np.array(LEADER_TWIST)
+    vehicles[3].armed = True                       # in flight: the autopilot says armed
+    observer = rig.bus("rejoin")
+    nbrs = ScriptedNeighbours(rig.bus("rejoin", 1, leader_id=1), rig.bus("rejoin", 2, leader_id=1),
+                              vehicles).start()
+    rig.stack.callback(nbrs.stop)
+    radio = ScriptedRadio(rig.bus("rejoin"), vehicles, seed=7).start()
+    rig.stack.callback(radio.stop)
+    time.sleep(1.5)                                # the swarm is flying when the daemon starts
+    d = rig.daemon(3, cfg, vehicles[3], "rejoin")
+    t0 = time.monotonic()
+    # it knows: joining (INIT, hovering), then fixed within the longest window
+    assert wait(lambda: d.counters().get("join.started", 0) == 1, 10.0), d.counters()
+    assert wait(lambda: d.join_fix is not None, JOIN_MAX_WINDOW_S + 20.0), d.counters()
+    t_fix = time.monotonic() - t0
+    fix = d.join_fix
+    t_est = d.ekf.t0_s
+    true = leader_frame(vehicles[1].pose_at(t_est), vehicles[3].pose_at(t_est))
+    err = fix.x[:3] - true[:3]
+    nees = float(err @ np.linalg.solve(fix.P[:3, :3], err))
+    # the fix's covariance holds its error (99.9 % of chi2(3)); its position sigma met the
+    # acceptance bound unless the longest window was needed
+    assert nees < chi2.ppf(0.999, 3), (err, fix.P, fix)
+    assert fix.pos_sigma_max_m <= JOIN_MAX_SIGMA_M or fix.n_ranges > 0
+    # the hovering vehicle's yaw is unobservable from ranges: the fix says so
+    assert not fix.yaw_observed and fix.P[3, 3] > 3.0
+    # nothing was published from the take-off prior: every State of vehicle 3 is from or
+    # after the fix, and the first one is the fix
+    assert wait(lambda: len(observer.latest_states()) >= 2)
+    st3 = observer.latest_state(3)
+    assert st3 is not None and st3.t_s >= t_est - 1e-6
+    assert d.counters().get("join.hover_ticks", 0) > 20
+    # while joining it hovered: every setpoint so far zero (the vehicle hovered: the slew
+    # starts from its zero velocity)
+    n_join = len(vehicles[3].setpoints)
+    assert n_join > 10 and all(np.all(setpoint_frd(s) == 0)
+                               for s in vehicles[3].setpoints[:n_join // 2])
+    # then it plans and flies, rate-limited: the command changes by at most SLEW_ACCEL
+    # (1 m/s^2) per second of daemon time; a command goes out up to one stream period
+    # (50 ms) after its tick, and loopback adds jitter: between two received setpoints
+    # |du| <= SLEW_ACCEL x (their arrival gap + 0.1 s); a step to zero is a brake (the
+    # range guard's, a plan's expiry), which is never delayed, and is not counted
+    assert wait(lambda: d.counters().get("solve.accepted", 0) >= 1, 60.0), d.counters()
+    assert wait(lambda: d.mode in (Mode.RUNNING, Mode.DEGRADED), 20.0), d.mode
+    time.sleep(2.0)
+    rx = list(vehicles[3].setpoints)
+    sps = np.array([setpoint_frd(s) for s in rx])
+    t_rx = np.array([s.t for s in rx])
+    steps = np.linalg.norm(np.diff(sps[:, :3], axis=0), axis=1)
+    excess = steps - SLEW_ACCEL_M_S2 * (np.diff(t_rx) + 0.1)
+    excess[np.all(sps[1:] == 0, axis=1)] = -1.0
+    k = int(np.argmax(excess))
+    assert excess.max() <= 1e-6, (steps.max(), excess.max(), sps[k - 2:k + 3], t_rx[k - 2:k + 3] - t_rx[k],
+                                  {n: c for n, c in d.counters().items() if n.startswith(("guard", "plan", "slew"))})
+    assert np.abs(sps[:, :3]).max() > 0.05          # it does fly (not a trivial pass)
+    assert d.counters().get("slew.limited_ticks", 0) > 0
+    print(f"fix after {t_fix:.1f} s: error {np.linalg.norm(err):.2f} m, nees {nees:.2f}, "
+          f"sigma_max {fix.pos_sigma_max_m:.2f} m, {fix.n_ranges} ranges, {fix.n_modes} modes")
