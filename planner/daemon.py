@@ -76,6 +76,8 @@ JOIN_MAX_SIGMA_M = 1.0
 #: (linear m/s^2, yaw rad/s^2): the first setpoints continue from the vehicle's velocity
 SLEW_ACCEL_M_S2 = 1.0
 SLEW_YAW_ACCEL_RAD_S2 = 1.0
+#: the autopilot modes (HEARTBEAT) in which it follows this daemon's setpoints
+EXTERNAL_CONTROL_MODES = frozenset({"OFFBOARD", "GUIDED"})
 
 
 @dataclass(frozen=True)
@@ -336,6 +338,9 @@ class Daemon:
         self._slew_u: np.ndarray | None = None            # rate-limited command (active if set)
         self._slew_t: float | None = None
         self._slew_until_joined = False
+        # the autopilot left external control (e.g. HOLD after a lost link): docs/daemon.md
+        self._seen_external = False
+        self._control_lost = False
         on_message = getattr(bus, "on_message", None)
         if callable(on_message):
             on_message(self._on_plan_received, kinds=[Kind.PLAN])
@@ -698,6 +703,7 @@ class Daemon:
             self.link.start_stream()
             self._stream_started = True
             log.info("vehicle link alive: setpoint stream started")
+        self._watch_control(now, tel)
         if tel.link_alive and self.config.safety.auto_engage and not (self._engaged or self._engaging):
             if self.lockstep:
                 self._engage_tick()
@@ -838,6 +844,40 @@ class Daemon:
             return
         if self._publish(self.bus.publish_state, State(self.vehicle_id, ekf.t_s, x_hat, P)):
             self._fence_state_t = ekf.t_s
+
+    # -- the autopilot's mode
+    def _watch_control(self, now: float, tel: VehicleTelemetry) -> None:
+        """Notice the autopilot leaving external control (OFFBOARD / GUIDED, from its
+        HEARTBEAT) after it had been in it, e.g. its offboard-loss failsafe (HOLD) while
+        the MAVLink link was lost: the daemon then reports HOLDING (not RUNNING), streams
+        zero velocity again, and with ``safety.auto_engage`` re-engages (warm-up, OFFBOARD,
+        arm); its commands continue rate-limited from the vehicle's velocity.  Without
+        auto_engage it never switches the mode itself: the operator does."""
+        if not tel.link_alive or tel.mode is None:
+            return
+        if tel.mode in EXTERNAL_CONTROL_MODES:
+            if self._control_lost:
+                self._counters["vehicle.control_regained"] += 1
+                log.warning("vehicle back in %s: flying the plan again", tel.mode)
+            self._seen_external, self._control_lost = True, False
+            return
+        if not self._seen_external or self._stream_stopped_by_us:
+            return
+        if not self._control_lost:
+            self._control_lost = True
+            self._counters["vehicle.control_lost"] += 1
+            self._slew_u, self._slew_t = self._own_twist(tel).copy(), now
+            self._slew_until_joined = False
+            if self.config.safety.auto_engage and not self._engaging:
+                self._engaged = False          # the tick's engagement runs again
+                self._counters["engage.reengage"] += 1
+            log.warning("vehicle in %s, no longer following the setpoints: HOLDING%s", tel.mode,
+                        "; re-engaging" if self.config.safety.auto_engage else
+                        " until the operator switches it back")
+        self._counters["vehicle.not_external_ticks"] += 1
+        if tel.stream in ("stopped_stale", "idle"):
+            self.link.start_stream()           # zero velocity: what the autopilot holds
+            self._counters["stream.restarted"] += 1
 
     # -- joining a flight in progress
     def _join_decide(self, now: float, tel: VehicleTelemetry) -> None:
@@ -1226,6 +1266,10 @@ class Daemon:
             self._mode = Mode.HOLDING   # latched: the autopilot's failsafe has the vehicle
             return
         zero = np.zeros(4)
+        if self._control_lost:
+            self._mode = Mode.HOLDING   # the autopilot holds the vehicle, not our plan
+            self._send(zero, now)
+            return
         if self._join_state == "joining":
             self._counters["join.hover_ticks"] += 1
             self._mode = Mode.INIT      # starting: no estimate yet (docs/daemon.md)

@@ -118,7 +118,8 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     # range guard's, a plan's expiry), which is never delayed, and is not counted
     assert wait(lambda: d.counters().get("solve.accepted", 0) >= 1, 60.0), d.counters()
     assert wait(lambda: d.mode in (Mode.RUNNING, Mode.DEGRADED), 20.0), d.mode
-    time.sleep(2.0)
+    # until the limiter has caught up with the plan's command (it is off after that)
+    assert wait(lambda: d.counters().get("slew.caught_up", 0) >= 1, 30.0), d.counters()
     rx = list(vehicles[3].setpoints)
     sps = np.array([setpoint_frd(s) for s in rx])
     t_rx = np.array([s.t for s in rx])
@@ -126,8 +127,10 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     excess = steps - SLEW_ACCEL_M_S2 * (np.diff(t_rx) + 0.1)
     excess[np.all(sps[1:] == 0, axis=1)] = -1.0
     k = int(np.argmax(excess))
-    assert excess.max() <= 1e-6, (steps.max(), excess.max(), sps[k - 2:k + 3], t_rx[k - 2:k + 3] - t_rx[k],
-                                  {n: c for n, c in d.counters().items() if n.startswith(("guard", "plan", "slew"))})
+    assert excess.max() <= 1e-6, (steps.max(), excess.max(), sps[k - 2:k + 3],
+                                  t_rx[k - 2:k + 3] - t_rx[k],
+                                  {n: c for n, c in d.counters().items()
+                                   if n.startswith(("guard", "plan", "slew"))})
     assert np.abs(sps[:, :3]).max() > 0.05          # it does fly (not a trivial pass)
     assert d.counters().get("slew.limited_ticks", 0) > 0
     print(f"fix after {t_fix:.1f} s: error {np.linalg.norm(err):.2f} m, nees {nees:.2f}, "
