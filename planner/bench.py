@@ -326,7 +326,7 @@ def _status_counts(results) -> dict:
 def _solve_summary(records: list) -> dict:
     """records: (PlanResult, wall, cpu)."""
     res = [r for r, _, _ in records]
-    ok = [r for r in res if r.status.accepted]
+    ok = [r for r in res if r.status.converged]      # the gain of converged solves only
     return {"wall": _stats([w for _, w, _ in records]), "cpu": _stats([c for _, _, c in records]),
             "ipopt_wall": _stats([r.solve_time_s for r in res]),
             "iterations_median": float(np.median([r.iterations for r in res])) if res else float("nan"),
@@ -378,7 +378,7 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                 res_c = lc.solve(*sc.solve_args(), initial=guess, warm=False)
                 capped.append((res_c.status.value, res_c.objective / rec[0].objective
                                if res_c.plan is not None and not res_c.kept_previous
-                               and rec[0].status.accepted else float("nan")))
+                               and rec[0].status.converged else float("nan")))
         if with_local:
             cfg = scenarios[0].cfg
             local_rows.append({

@@ -80,9 +80,14 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: Violation of a collision or connectivity row (m) tolerated when an interrupted solve's
-#: iterate is checked (IPOPT's own constr_viol_tol is 1e-4 on the scaled problem; the rows
-#: already include the L h / 4 sampling margin, centimetres at the defaults).
-FEASIBILITY_TOL_M = 1e-6
+#: iterate is checked: IPOPT's own constr_viol_tol (1e-4, unscaled), so an interrupted
+#: iterate meets the standard of a converged one.  The collision rows already include the
+#: L h / 4 sampling margin (0.54 m at the defaults).
+FEASIBILITY_TOL_M = 1e-4
+#: A guess (the plan in force, shifted) "breaks a constraint" only beyond this violation (m):
+#: converged plans sit on their active rows and miss them by up to FEASIBILITY_TOL_M, and
+#: such a plan must not be replaced by a worse iterate for it.
+GUESS_VIOLATION_M = 1e-3
 #: Relative gain in the metric over the initial guess for which an interrupted solve's
 #: feasible iterate replaces the plan in force (a smaller one is not worth a new plan).
 MIN_IMPROVEMENT = 1e-3
@@ -112,7 +117,13 @@ class SolveStatus(str, enum.Enum):
 
     @property
     def accepted(self) -> bool:
+        """A new plan came out of the solve (converged, or a feasible interrupted iterate)."""
         return self in (SolveStatus.OPTIMAL, SolveStatus.ACCEPTABLE, SolveStatus.FEASIBLE)
+
+    @property
+    def converged(self) -> bool:
+        """IPOPT reached its (acceptable) tolerance."""
+        return self in (SolveStatus.OPTIMAL, SolveStatus.ACCEPTABLE)
 
 
 _IPOPT_STATUS = {
@@ -692,9 +703,13 @@ class _Solver:
                 and int(stats.get("iter_count", 0)) > 0 \
                 and self._usable_iterate(built, c_opt, c0, p, lbg_ineq, metric0):
             status = SolveStatus.FEASIBLE
+            elapsed = time.perf_counter() - start        # the check is part of the solve
         if status.accepted and np.all(np.isfinite(c_opt)):
             metric = float(built.objective_fn(c_opt, p))
-            if status is not SolveStatus.FEASIBLE:    # an interrupted solve's multipliers
+            # multipliers for the next warm start: a converged solve's, or an interrupted
+            # one's if it was itself warm-started (then they are closer to the new point
+            # than the older converged ones; a cold interrupted solve's are not)
+            if status.converged or use_warm:
                 self._lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
             plans = [InputSpline(t0_s, horizon_s, c_opt[r * per:(r + 1) * per]
                                  .reshape(KAPPA, cfg.n_ctrl).copy(), cfg.degree)
@@ -710,20 +725,23 @@ class _Solver:
     def _usable_iterate(built: _Built, c: np.ndarray, c0: np.ndarray, p: np.ndarray,
                         lbg_ineq: np.ndarray, metric0: float) -> bool:
         """An interrupted solve's last iterate is worth flying if it satisfies every
-        inequality, re-evaluated in single shooting (on the poses the plan really gives,
-        not on IPOPT's not yet consistent lifted variables), and either the initial guess
-        (the plan in force, shifted to the new horizon) does not, or the iterate improves
-        its metric by at least ``MIN_IMPROVEMENT`` (relative)."""
+        inequality to ``FEASIBILITY_TOL_M``, re-evaluated in single shooting (on the poses
+        the plan really gives, not on IPOPT's not yet consistent lifted variables), has a
+        finite metric, and either the initial guess (the plan in force, shifted to the new
+        horizon) misses a row by more than ``GUESS_VIOLATION_M`` or the iterate improves
+        the guess's metric by at least ``MIN_IMPROVEMENT`` (relative)."""
         if not np.all(np.isfinite(c)):
             return False
         g = np.asarray(built.constraints_fn(c, p), dtype=float).ravel()
         if not np.all(g >= lbg_ineq - FEASIBILITY_TOL_M):
             return False
-        g0 = np.asarray(built.constraints_fn(c0, p), dtype=float).ravel()
-        if not np.all(g0 >= lbg_ineq - FEASIBILITY_TOL_M):
-            return True
         metric = float(built.objective_fn(c, p))
-        return bool(np.isfinite(metric) and metric > metric0 + MIN_IMPROVEMENT * abs(metric0))
+        if not np.isfinite(metric):
+            return False
+        g0 = np.asarray(built.constraints_fn(c0, p), dtype=float).ravel()
+        if not np.all(g0 >= lbg_ineq - GUESS_VIOLATION_M):
+            return True
+        return bool(metric > metric0 + MIN_IMPROVEMENT * abs(metric0))
 
 
 def _flat(ctrl: np.ndarray) -> np.ndarray:

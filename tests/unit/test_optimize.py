@@ -64,7 +64,7 @@ def test_local_same_improves_objective_and_shrinks_predicted_uncertainty(seed):
     nbrs, priors = follower_problem(q, plans)
     planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2, op.Objective.SAME)
     res = planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
-    assert res.status.accepted, res.message
+    assert res.status.converged, res.message
     assert res.objective > res.objective_initial
     before, _, _ = numpy_block_and_min_distance(q, plans[1], nbrs, 1)
     after, dmin, u = numpy_block_and_min_distance(q, res.plan, nbrs, 1, fine=10)
@@ -140,7 +140,7 @@ def test_decentralized_same_reaches_fraction_of_centralized_lambda_min():
     prior_z = gm.NumpyOps.block_diag([priors[1], priors[2]])
     res, central_plans = central.solve(0.0, TF, q, prior_z, inv, [(p, c) for c, p in parent.items()],
                                        initial=[plans[i] for i in range(n)], warm=False)
-    assert res.status.accepted
+    assert res.status.converged
     lam_random = exact_lambda_min([plans[i] for i in range(n)])
     lam_dec = exact_lambda_min([decentral[i] for i in range(n)])
     lam_cen = exact_lambda_min(central_plans)
@@ -159,7 +159,7 @@ def test_timeout_keeps_previous_plan_and_says_so():
     nbrs, priors = follower_problem(q, plans)
     planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
     first = planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
-    assert first.status.accepted
+    assert first.status.converged
     hurried = op.LocalPlanner(op.PlannerConfig(max_wall_time_s=1e-4), op.Role.FOLLOWER, 2)
     hurried.current = first.plan
     res = hurried.solve(1.0, TF - 1.0, q[1], priors[1], nbrs)
@@ -167,42 +167,82 @@ def test_timeout_keeps_previous_plan_and_says_so():
     assert res.kept_previous and res.plan is first.plan and hurried.current is first.plan
 
 
+def _keeps_constraints(q, plan, nbrs, i=1) -> bool:
+    """numpy check of a plan against the optimizer's rows on its own grid: collision with
+    the sampling margin (and no clearance: these scenarios have none), tree edges within
+    keep_within (the scenarios start within it, so the shrink rule does not apply)."""
+    h = TF / CFG.n_steps
+    own = op.predict_poses(q[i], plan, 0.0, TF, CFG.n_steps)[1:, :3]
+    for nb in nbrs:
+        d = np.linalg.norm(own - op.predict_poses(nb.pose0, nb.plan, 0.0, TF, CFG.n_steps)[1:, :3],
+                           axis=1)
+        if np.any(d < CFG.collision_m + CFG.max_closing_speed_m_s * h / 4.0 - 1e-4):
+            return False
+        if nb.tree_edge and np.any(d > CFG.keep_within_m + 1e-4):
+            return False
+    return True
+
+
 def test_interrupted_solve_flies_its_iterate_only_when_feasible_and_better():
     """A solve stopped by the iteration limit (deterministic, unlike the wall-time cap,
     which takes the same path) takes its last iterate as the plan only if that iterate keeps
-    every constraint and improves on the initial guess, or the guess itself broke one;
-    otherwise the previous plan stays.  Checked with the numpy Gramian and on a grid ten
-    times finer than the optimizer's, and both outcomes must occur."""
+    every constraint and either improves the initial guess by MIN_IMPROVEMENT or the guess
+    broke a constraint; otherwise the previous plan stays.  Checked with numpy (predicted
+    poses, the numpy Gramian) and on a grid ten times finer than the optimizer's."""
     from planner.metrics import generalized_mean_min
+
+    def interrupted(q, nbrs, priors, guess, k, objective=op.Objective.SAME):
+        planner = op.LocalPlanner(replace(CFG, max_iter=k), op.Role.FOLLOWER, 2, objective)
+        planner.current = guess
+        return planner, planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=guess, warm=False)
+
+    def flown_safely(q, plan, nbrs):
+        _, dmin, _ = numpy_block_and_min_distance(q, plan, nbrs, 1, fine=10)
+        return dmin >= CFG.collision_m and _keeps_constraints(q, plan, nbrs)
+
+    # 1. random guesses, which break tree-edge rows: any feasible iterate is taken
     outcomes = set()
     for seed in (0, 2, 3):
         q, plans = scenario(seed)
         nbrs, priors = follower_problem(q, plans)
-        guess_block, guess_dmin, _ = numpy_block_and_min_distance(q, plans[1], nbrs, 1)
-        h = TF / CFG.n_steps
-        own = op.predict_poses(q[1], plans[1], 0.0, TF, CFG.n_steps)[1:, :3]
-        tree_ok = all(np.all(np.linalg.norm(own - op.predict_poses(
-            nb.pose0, nb.plan, 0.0, TF, CFG.n_steps)[1:, :3], axis=1) <= CFG.keep_within_m)
-            for nb in nbrs if nb.tree_edge)
-        guess_ok = tree_ok and guess_dmin >= CFG.collision_m + CFG.max_closing_speed_m_s * h / 4.0
+        assert not _keeps_constraints(q, plans[1], nbrs)
         for k in (1, 3, 8):
-            planner = op.LocalPlanner(replace(CFG, max_iter=k), op.Role.FOLLOWER, 2)
-            previous = InputSpline(0.0, TF, np.zeros((4, CFG.n_ctrl)))
-            planner.current = previous
-            res = planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
+            planner, res = interrupted(q, nbrs, priors, plans[1], k)
             outcomes.add(res.status)
             if res.status is op.SolveStatus.FEASIBLE:
                 assert not res.kept_previous and planner.current is res.plan
-                _, dmin, u = numpy_block_and_min_distance(q, res.plan, nbrs, 1, fine=10)
-                assert np.all(np.abs(u) <= 1.0 + 1e-9) and dmin >= CFG.collision_m
-                if guess_ok:
-                    block, _, _ = numpy_block_and_min_distance(q, res.plan, nbrs, 1)
-                    gain = generalized_mean_min(block, CFG.p) / generalized_mean_min(guess_block, CFG.p)
-                    assert gain >= 1.0 + op.MIN_IMPROVEMENT * (1 - 1e-6), (seed, k, gain)
+                assert flown_safely(q, res.plan, nbrs)
             else:
                 assert res.status is op.SolveStatus.ITERATION_LIMIT
-                assert res.kept_previous and res.plan is previous
+                # the previous plan stays, unless it would hit a neighbour: then braking
+                assert (res.kept_previous and res.plan is plans[1]) or (
+                    "braking" in res.message and np.all(res.plan.control_points == 0.0))
     assert outcomes == {op.SolveStatus.FEASIBLE, op.SolveStatus.ITERATION_LIMIT}
+
+    q, plans = scenario(0)
+    nbrs, priors = follower_problem(q, plans)
+    optimum = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2).solve(
+        0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
+    assert optimum.status.converged
+    # 2. the converged optimum as the plan in force: a few more iterations cannot improve it
+    # by 0.1 %, so it stays, although those iterates are feasible
+    for k in (1, 2, 4):
+        _, res = interrupted(q, nbrs, priors, optimum.plan, k)
+        assert res.status is op.SolveStatus.ITERATION_LIMIT, (k, res.status)
+        assert res.kept_previous and res.plan is optimum.plan
+    # 3. a feasible but suboptimal plan in force (the trace objective's optimum, same
+    # constraints): the interrupted SAME solve improves it and is taken
+    trace = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2, op.Objective.TRACE).solve(
+        0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
+    assert trace.status.converged and _keeps_constraints(q, trace.plan, nbrs)
+    before, _, _ = numpy_block_and_min_distance(q, trace.plan, nbrs, 1)
+    for k in (1, 2, 4):
+        _, res = interrupted(q, nbrs, priors, trace.plan, k)
+        assert res.status is op.SolveStatus.FEASIBLE, (k, res.status)
+        assert flown_safely(q, res.plan, nbrs)
+        after, _, _ = numpy_block_and_min_distance(q, res.plan, nbrs, 1)
+        gain = generalized_mean_min(after, CFG.p) / generalized_mean_min(before, CFG.p)
+        assert gain >= 1.0 + op.MIN_IMPROVEMENT, (k, gain)
 
 
 def test_bad_parameters_raise_value_error():
@@ -229,7 +269,7 @@ def test_long_tree_edge_must_shrink_and_is_not_relaxed():
     far[0] += 6.5
     res = planner.solve(0.0, TF, q[1], priors[1],
                         [op.NeighbourInfo(0, far, None, nbrs[0].inv_noise, tree_edge=True)])
-    assert res.status.accepted and "relaxed" not in res.message
+    assert res.status.converged and "relaxed" not in res.message
     own = op.predict_poses(q[1], res.plan, 0.0, TF, CFG.n_steps)[1:, :3]
     t_s = 0.5 * TF / CFG.n_steps * np.arange(1, CFG.n_samples)
     allowed = np.maximum(CFG.keep_within_m, 6.5 - CFG.separation_speed_m_s * t_s)
@@ -246,7 +286,7 @@ def test_infeasible_connectivity_is_relaxed_but_collision_never_is():
     far[0] += 6.5
     res = planner.solve(0.0, TF, q[1], priors[1],
                         [op.NeighbourInfo(0, far, None, nbrs[0].inv_noise, tree_edge=True)])
-    assert res.status.accepted and "connectivity relaxed" in res.message
+    assert res.status.converged and "connectivity relaxed" in res.message
     strict = op.LocalPlanner(op.PlannerConfig(max_wall_time_s=20.0, relax_connectivity=False,
                                               separation_speed_m_s=5.0),
                              op.Role.FOLLOWER, 2)
@@ -282,7 +322,7 @@ def test_pair_found_inside_the_collision_distance_must_separate_and_can():
     close = [op.NeighbourInfo(0, np.array([1.2, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise)]
     planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 1)
     res = planner.solve(0.0, TF, pose, priors[1], close)
-    assert res.status.accepted
+    assert res.status.converged
     own = op.predict_poses(pose, res.plan, 0.0, TF, CFG.n_steps)[1:, :3]
     d = np.linalg.norm(own - np.array([1.2, 0.0, 0.0]), axis=1)
     h = TF / CFG.n_steps
