@@ -419,41 +419,73 @@ def test_other_components_and_non_autopilot_heartbeats_are_counted(make_pair):
     assert link.telemetry().armed.value is False       # the GCS heartbeat's "armed" bit
 
 
+def _bound_cases():
+    """(name, message just inside a bound, message just outside it): LIMITS at 0.99 / 1.01."""
+    vmax, wmax = LIMITS.max_speed_m_s, LIMITS.max_angular_rate_rad_s
+    lo, hi = LIMITS.home_amsl_m
+    att = mavlink2.MAVLink_attitude_message
+    lpos = mavlink2.MAVLink_local_position_ned_message
+    pitch = 1.55                                    # cos = 0.0208: yaw-angle rate = r / cos
+
+    def odom(vx):
+        return mavlink2.MAVLink_odometry_message(
+            1, protocol.FRAME_LOCAL_NED, protocol.FRAME_BODY_FRD, 0, 0, 0, [1, 0, 0, 0],
+            vx, 0, 0, 0, 0, 0, [math.nan] * 21, [math.nan] * 21)
+
+    def home(amsl_m):
+        rel_mm = 5000
+        return mavlink2.MAVLink_global_position_int_message(
+            1, 0, 0, int(round(amsl_m * 1000)) + rel_mm, rel_mm, 0, 0, 0, 0)
+
+    inside = 0.99 * vmax / math.sqrt(2.0)
+    return [
+        ("speed, LOCAL_POSITION_NED", lpos(1, 0, 0, -1, inside, inside, 0),
+         lpos(1, 0, 0, -1, 1.01 * vmax, 0, 0)),
+        ("speed, ODOMETRY", odom(0.99 * vmax), odom(1.01 * vmax)),
+        ("yaw body rate", att(1, 0, 0, 0.5, 0, 0, 0.99 * wmax), att(1, 0, 0, 0.5, 0, 0, 1.01 * wmax)),
+        ("pitch body rate", att(1, 0, 0, 0.5, 0, 0.99 * wmax, 0), att(1, 0, 0, 0.5, 0, 1.01 * wmax, 0)),
+        ("derived yaw-angle rate", att(1, 0, pitch, 0.5, 0, 0, 0.99 * wmax * math.cos(pitch)),
+         att(1, 0, pitch, 0.5, 0, 0, 1.01 * wmax * math.cos(pitch))),
+        ("roll angle", att(1, 0.99 * math.pi, 0, 0.5, 0, 0, 0), att(1, math.pi + 0.01, 0, 0.5, 0, 0, 0)),
+        ("pitch angle", att(1, 0, 0.99 * math.pi / 2, 0.5, 0, 0, 0),
+         att(1, 0, math.pi / 2 + 0.01, 0.5, 0, 0, 0)),
+        ("yaw angle (float32 pi accepted)", att(1, 0, 0, math.pi, 0, 0, 0),
+         att(1, 0, 0, math.pi + 0.01, 0, 0, 0)),
+        ("home altitude, low end", home(lo + 1.0), home(lo - 1.0)),
+        ("home altitude, high end", home(hi - 1.0), home(hi + 1.0)),
+    ]
+
+
 def test_plausibility_bounds_are_where_the_limits_say(make_pair):
-    """Just inside each bound is accepted, just outside refused (counted, value kept)."""
+    """Just inside each bound is accepted, just outside refused: counted, value kept."""
     link, veh = make_pair(vehicle=dict(send_telemetry=False))
     link.wait_heartbeat(2.0)
     attacker = Attacker(link)
-    vmax, wmax = LIMITS.max_speed_m_s, LIMITS.max_angular_rate_rad_s
     mav = _codec(1, 1)
+
+    def snapshot():
+        t = link.telemetry()
+        return (t.vel_body_flu_m_s.value, t.yaw_rate_flu_rad_s.value, t.attitude.value)
+
     try:
         attacker.send(mavlink2.MAVLink_attitude_message(1, 0.0, 0.0, 0.0, 0, 0, 0).pack(mav))
         attacker.sync()
-        # a speed of 0.99 vmax split over two axes, then 1.01 vmax on one
-        inside = 0.99 * vmax / math.sqrt(2.0)
-        attacker.send(mavlink2.MAVLink_local_position_ned_message(
-            2, 0, 0, -1, inside, inside, 0).pack(mav))
-        attacker.sync()
-        assert math.hypot(*link.telemetry().vel_body_flu_m_s.value) == pytest.approx(0.99 * vmax)
-        attacker.send(mavlink2.MAVLink_local_position_ned_message(
-            3, 0, 0, -1, 1.01 * vmax, 0, 0).pack(mav))
-        attacker.sync()
-        assert link.stats().rejected.get("implausible", 0) == 1
-        assert math.hypot(*link.telemetry().vel_body_flu_m_s.value) == pytest.approx(0.99 * vmax)
-        # yaw rate: 0.99 wmax accepted (level: the yaw-angle rate is the body rate), 1.01 refused
-        attacker.send(mavlink2.MAVLink_attitude_message(4, 0, 0, 0.5, 0, 0, 0.99 * wmax).pack(mav))
-        attacker.sync()
-        assert abs(link.telemetry().yaw_rate_flu_rad_s.value) == pytest.approx(0.99 * wmax, rel=1e-6)
-        attacker.send(mavlink2.MAVLink_attitude_message(5, 0, 0, 0.5, 0, 0, 1.01 * wmax).pack(mav))
-        attacker.sync()
-        assert link.stats().rejected.get("implausible", 0) == 2
-        # the float32 rounding of pi is an accepted yaw; pi + 0.01 is not
-        attacker.send(mavlink2.MAVLink_attitude_message(6, 0, 0, math.pi, 0, 0, 0).pack(mav))
-        attacker.sync()
-        assert link.telemetry().attitude.value.yaw_ned_rad == pytest.approx(math.pi, abs=1e-6)
-        attacker.send(mavlink2.MAVLink_attitude_message(7, 0, 0, math.pi + 0.01, 0, 0, 0).pack(mav))
-        attacker.sync()
-        assert link.stats().rejected.get("implausible", 0) == 3
+        for name, ok_msg, bad_msg in _bound_cases():
+            before = link.stats().rejected.get("implausible", 0)
+            previous = snapshot()
+            attacker.send(ok_msg.pack(mav))
+            attacker.sync()
+            assert link.stats().rejected.get("implausible", 0) == before, name
+            accepted = snapshot()
+            # every telemetry case differs from the one before it: the value landed
+            assert name.startswith("home") or accepted != previous, name
+            attacker.send(bad_msg.pack(mav))
+            attacker.sync()
+            assert link.stats().rejected.get("implausible", 0) == before + 1, name
+            assert snapshot() == accepted, name           # the refused value never landed
+        t = link.telemetry()
+        assert t.attitude.value.yaw_ned_rad == pytest.approx(math.pi, abs=1e-6)
+        assert math.hypot(*t.vel_body_flu_m_s.value) == pytest.approx(0.99 * LIMITS.max_speed_m_s)
     finally:
         attacker.close()
 
