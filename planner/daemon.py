@@ -41,7 +41,7 @@ from planner.optimize import (LocalPlanner, NeighbourInfo, PlanResult, Role, cle
                               position_sigma_m)
 from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, Status, TickAck,
                                 WireError, is_fresh)
-from planner.rejoin import WindowRange, fix_from_ranges
+from planner.rejoin import WindowRange, fix_from_ranges, fix_yaw_from_probe
 from planner.ports import Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort, VehicleTelemetry
 from planner.safety import RangeGuard, RangeGuardMonitor
 from planner.spline import InputSpline
@@ -72,6 +72,15 @@ JOIN_MIN_WINDOW_S = 2.0
 JOIN_MAX_WINDOW_S = 8.0
 JOIN_RETRY_S = 1.0
 JOIN_MAX_SIGMA_M = 1.0
+#: a hovering vehicle's yaw is not observable from ranges: once the position is fixed, the
+#: joining daemon flies a short probe in its body frame, JOIN_PROBE_SPEED_M_S forward for
+#: half of JOIN_PROBE_S, back for the other half (rate-limited; the range guard applies),
+#: and fixes position and yaw from the whole window
+#: the hover fix's position covariance is inflated by this as the probe fix's prior (the
+#: hover fix from two anchors can be over-confident: docs/daemon.md, "Not done")
+JOIN_PRIOR_INFLATION = 4.0
+JOIN_PROBE_S = 3.0
+JOIN_PROBE_SPEED_M_S = 0.5
 #: commands after a (re)join or a re-engagement change by at most this per second
 #: (linear m/s^2, yaw rad/s^2): the first setpoints continue from the vehicle's velocity
 SLEW_ACCEL_M_S2 = 1.0
@@ -321,6 +330,8 @@ class Daemon:
         # is up and that acknowledged since it (re)appeared, or were up at this daemon's
         # first step and never went; one that times out is waited for after its next ack
         self._present_at_start: frozenset[int] | None = None
+        self._first_step: int | None = None
+        self._first_ack: dict[int, TickAck] = {}   # the first ack received from each
         self._acked_since_up: set[int] = set()
         self._went_away: set[int] = set()
         self._fence_state_t = -1.0                 # what this daemon published (own fences)
@@ -334,6 +345,7 @@ class Daemon:
         self._nbr_planning_since: dict[int, float] = {}   # neighbour -> its first plan (est.)
         self._nbr_plan_end = -math.inf                    # latest end of a neighbour's plan
         self._join_win: dict | None = None
+        self._join_probe_t0: float | None = None          # daemon time the probe started
         self.join_fix = None                              # the accepted planner.rejoin.RangeFix
         self._slew_u: np.ndarray | None = None            # rate-limited command (active if set)
         self._slew_t: float | None = None
@@ -459,6 +471,7 @@ class Daemon:
                 acks = self._peer_acks.setdefault(vid, {})
                 acks[msg.step] = msg
                 self._acked_since_up.add(vid)
+                self._first_ack.setdefault(vid, msg)
                 for k in [k for k in acks if k < msg.step - _ACKS_KEPT]:
                     del acks[k]
             else:
@@ -467,15 +480,23 @@ class Daemon:
             self._peer_cond.notify_all()
 
     def _have_fenced(self, vid: int, ack: TickAck) -> bool:
-        """Every message ``ack`` names has arrived from ``vid`` (caller holds the lock)."""
+        """Every message ``ack`` names has arrived from ``vid`` (caller holds the lock).
+
+        A daemon that started after step 0 (late, or restarted mid-flight) may have
+        subscribed after a named message was published: what the first acknowledgement it
+        received from ``vid`` names (and anything older) is not waited for, it can never
+        arrive (one publisher's messages on a key arrive in order); newer ones were
+        published after it subscribed."""
         h = self._peer_hist
-        if ack.state_t_s >= 0 and not any(m.t_s >= ack.state_t_s
-                                           for m in h[Kind.STATE].get(vid, ())):
+        floor = self._first_ack.get(vid) if (self._first_step or 0) > 0 else None
+        need_state = ack.state_t_s >= 0 and (floor is None or ack.state_t_s > floor.state_t_s)
+        need_twist = ack.twist_t_s >= 0 and (floor is None or ack.twist_t_s > floor.twist_t_s)
+        need_plan = ack.plan_seq > 0 and (floor is None or ack.plan_seq > floor.plan_seq)
+        if need_state and not any(m.t_s >= ack.state_t_s for m in h[Kind.STATE].get(vid, ())):
             return False
-        if ack.twist_t_s >= 0 and not any(m.t_s >= ack.twist_t_s
-                                           for m in h[Kind.TWIST].get(vid, ())):
+        if need_twist and not any(m.t_s >= ack.twist_t_s for m in h[Kind.TWIST].get(vid, ())):
             return False
-        if ack.plan_seq > 0 and not any(m.seq >= ack.plan_seq for m in h[Kind.PLAN].get(vid, ())):
+        if need_plan and not any(m.seq >= ack.plan_seq for m in h[Kind.PLAN].get(vid, ())):
             return False
         return True
 
@@ -502,6 +523,7 @@ class Daemon:
         with self._peer_cond:
             if self._present_at_start is None:
                 self._present_at_start = alive_now()
+                self._first_step = step
             if step == 0:
                 return
 
@@ -772,6 +794,13 @@ class Daemon:
     def _twist_for(self, t_s: float, est) -> np.ndarray:
         u = self._input_at(self._twist_hist, t_s, est.twist_max_age_s)
         if u is None:
+            # late (a loaded machine, a lost message): the last twist, held while the leader
+            # is still a neighbour (its plan is smooth; zero was metres off within seconds
+            # of a turn), zero after that
+            u = self._input_at(self._twist_hist, t_s, self.config.safety.neighbour_timeout_s)
+            if u is not None:
+                self._counters["twist.held"] += 1
+                return u
             self._counters["twist.stale"] += 1
             return np.zeros(4)
         return u
@@ -969,18 +998,39 @@ class Daemon:
         w["next_try"] = w["t"] + JOIN_RETRY_S
         self._counters["join.attempts"] += 1
         try:
-            fix = fix_from_ranges(np.asarray(w["inputs"]), ts, w["ranges"],
-                                  Q_step=self._est_cfg.q_robot(ts), seed=self.vehicle_id)
+            if w.get("probed"):
+                # the probe's part of the window, with the hover fix as the position prior
+                k0, hover = w["k_probe"], w["hover_fix"]
+                fix = fix_yaw_from_probe(
+                    np.asarray(w["inputs"][k0:]), ts,
+                    [WindowRange(r.k - k0, r.range_m, r.var_m2, r.anchor, r.anchor_pos,
+                                 r.anchor_cov) for r in w["ranges"] if r.k >= k0],
+                    hover.x[:3], JOIN_PRIOR_INFLATION * hover.P[:3, :3],
+                    Q_step=self._est_cfg.q_robot(ts))
+            else:
+                fix = fix_from_ranges(np.asarray(w["inputs"]), ts, w["ranges"],
+                                      Q_step=self._est_cfg.q_robot(ts), seed=self.vehicle_id)
         except (ValueError, np.linalg.LinAlgError):
             log.exception("join: fix from ranges failed")
             fix = None
-        longest = dur + 1e-9 >= JOIN_MAX_WINDOW_S
+        longest = dur + 1e-9 >= JOIN_MAX_WINDOW_S + (JOIN_PROBE_S if w.get("probed") else 0.0)
         if fix is None:
             if longest:      # nothing usable in the longest window: start a new one
                 self._counters["join.window_restarts"] += 1
                 self._join_win = None
+                self._join_probe_t0 = None
             return
         if fix.pos_sigma_max_m > JOIN_MAX_SIGMA_M and not longest:
+            return
+        if not fix.yaw_observed and not w.get("probed") and not longest:
+            # the position is fixed, the yaw is not: the probe, then a fix from it all
+            w["probed"] = True
+            w["k_probe"], w["hover_fix"] = len(w["inputs"]), fix
+            self._join_probe_t0 = now
+            w["next_try"] = w["t"] + JOIN_PROBE_S + 0.5
+            self._counters["join.probes"] += 1
+            log.info("join: position fixed (sigma %.2f m), yaw unobserved: probing",
+                     fix.pos_sigma_max_m)
             return
         self.join_fix = fix
         self.ekf = DecentralizedEKF(self.index, fix.x, fix.P, self._est_cfg, t0_s=w["t"])
@@ -990,6 +1040,7 @@ class Daemon:
         if pc.horizon_mode == "fixed_tf" and math.isfinite(self._nbr_plan_end):
             self._mission_start_s = self._nbr_plan_end - pc.horizon_s   # the swarm's end
         self._join_win = None
+        self._join_probe_t0 = None
         self._slew_until_joined = False
         self._join_state = "joined"
         self._counters["join.fixed"] += 1
@@ -1271,9 +1322,15 @@ class Daemon:
             self._send(zero, now)
             return
         if self._join_state == "joining":
-            self._counters["join.hover_ticks"] += 1
             self._mode = Mode.INIT      # starting: no estimate yet (docs/daemon.md)
-            self._send(zero, now)
+            t0 = self._join_probe_t0
+            if t0 is not None and now < t0 + JOIN_PROBE_S and not self._guard_brake:
+                sign = 1.0 if now < t0 + 0.5 * JOIN_PROBE_S else -1.0
+                self._counters["join.probe_ticks"] += 1
+                self._send(np.array([sign * JOIN_PROBE_SPEED_M_S, 0.0, 0.0, 0.0]), now)
+            else:
+                self._counters["join.hover_ticks"] += 1
+                self._send(zero, now, slew=not self._guard_brake)
             return
         if self._clock_stuck:
             # no time has passed that we can tell: no plan can be evaluated for it (the
@@ -1349,13 +1406,15 @@ class Daemon:
         self._slew_t = now
         d = u - self._slew_u
         lim = SLEW_ACCEL_M_S2 * ts
+        lim_yaw = SLEW_YAW_ACCEL_RAD_S2 * ts
         n = float(np.linalg.norm(d[:3]))
+        within = n <= lim + 1e-12 and abs(float(d[3])) <= lim_yaw + 1e-12   # one step away
         if n > lim:
             d[:3] *= lim / n
-        d[3] = float(np.clip(d[3], -SLEW_YAW_ACCEL_RAD_S2 * ts, SLEW_YAW_ACCEL_RAD_S2 * ts))
+        d[3] = float(np.clip(d[3], -lim_yaw, lim_yaw))
         self._slew_u = self._slew_u + d
         out = self._slew_u.copy()
-        if release and not self._slew_until_joined and np.max(np.abs(out - u)) < 1e-9:
+        if release and not self._slew_until_joined and within:
             self._slew_u = None
             self._counters["slew.caught_up"] += 1
         else:

@@ -79,7 +79,8 @@ def _wcov(w, xs, mean):
     return 0.5 * (C + C.T)
 
 
-__all__ = ["YAW_UNINFORMED_VAR", "WindowRange", "RangeFix", "WindowModel", "fix_from_ranges"]
+__all__ = ["YAW_UNINFORMED_VAR", "WindowRange", "RangeFix", "WindowModel", "fix_from_ranges",
+           "fix_yaw_from_probe"]
 
 #: variance of an angle uniform on the circle, rad^2: what "yaw unknown" means here
 YAW_UNINFORMED_VAR = math.pi ** 2 / 3.0
@@ -450,3 +451,148 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
     return RangeFix(mean_end, P_end, mean0, P0, float(best_cost), len(rs), len(kept),
                     bool(P0[3, 3] < 0.5 * YAW_UNINFORMED_VAR), ess,
                     model.state(modes[0][1][:4], model.K))
+
+
+def fix_yaw_from_probe(inputs, dt_s: float, ranges, p_prior, P_prior, *, Q_step=None,
+                       n_yaw: int = 72, max_nfev: int = 40) -> RangeFix | None:
+    """Position and yaw from a window in which the vehicle moved (a probe), given a prior on
+    its position at the window's start (``p_prior`` (3,), ``P_prior`` (3, 3): a hover fix of
+    :func:`fix_from_ranges`).
+
+    The yaw's posterior is computed on a grid of ``n_yaw`` values over the circle (a
+    quadrature: every basin is seen, none is chosen by a local search); for each yaw the
+    position and the anchors' errors are the weighted least squares solution (the problem is
+    nearly linear in them given the yaw and the prior), with its Gauss-Newton covariance.
+    The result is the mixture's moments (yaw unwrapped about its circular mean), at the
+    window's end.
+    """
+    model = WindowModel(inputs, dt_s)
+    rs = [r for r in ranges
+          if 0 <= r.k <= model.K and math.isfinite(r.range_m) and r.range_m >= 0
+          and math.isfinite(r.var_m2) and r.var_m2 > 0
+          and (r.anchor == 0 or (r.anchor_pos is not None and np.all(np.isfinite(r.anchor_pos))))]
+    p_prior = np.asarray(p_prior, float)
+    P_prior = 0.5 * (np.asarray(P_prior, float) + np.asarray(P_prior, float).T)
+    if not rs or not np.all(np.isfinite(p_prior)) or not is_spd_3(P_prior):
+        return None
+    anchors = sorted({r.anchor for r in rs if r.anchor != 0})
+    col = {a: 3 + 3 * n for n, a in enumerate(anchors)}
+    n_par = 3 + 3 * len(anchors)
+    k_idx = np.array([r.k for r in rs])
+    z = np.array([r.range_m for r in rs])
+    w = 1.0 / np.sqrt(np.array([r.var_m2 for r in rs]))
+    a_pos = np.array([np.zeros(3) if r.anchor == 0 else np.asarray(r.anchor_pos, float)[:3]
+                      for r in rs])
+    a_col = np.array([col.get(r.anchor, -1) for r in rs])
+    linv = {}
+    for a in anchors:
+        covs = [np.asarray(r.anchor_cov, float)[:3, :3] for r in rs
+                if r.anchor == a and r.anchor_cov is not None and np.all(np.isfinite(r.anchor_cov))]
+        C = np.mean(covs, axis=0) if covs else np.eye(3) * 1e-6
+        C = 0.5 * (C + C.T) + np.eye(3) * 1e-9
+        linv[a] = np.linalg.inv(np.linalg.cholesky(C))
+    lp_inv = np.linalg.inv(np.linalg.cholesky(P_prior))
+    n = len(rs)
+    n_res = n + 3 * len(anchors) + 3
+
+    def make(yaw):
+        c, s = math.cos(yaw), math.sin(yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        shift = model.e[k_idx] @ R.T - model.f[k_idx]
+        Mk = model.M[k_idx]
+
+        def res(th):
+            p = np.einsum("mij,j->mi", Mk, th[:3]) + shift
+            b = np.zeros((n, 3))
+            for a in anchors:
+                b[a_col == col[a]] = th[col[a]:col[a] + 3]
+            h = np.linalg.norm(p - a_pos - b, axis=1)
+            out = np.empty(n_res)
+            out[:n] = (h - z) * w
+            for i, a in enumerate(anchors):
+                out[n + 3 * i:n + 3 * i + 3] = linv[a] @ th[col[a]:col[a] + 3]
+            out[n_res - 3:] = lp_inv @ (th[:3] - p_prior)
+            return out
+
+        def jac(th):
+            p = np.einsum("mij,j->mi", Mk, th[:3]) + shift
+            b = np.zeros((n, 3))
+            for a in anchors:
+                b[a_col == col[a]] = th[col[a]:col[a] + 3]
+            d = p - a_pos - b
+            h = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+            u = d / h[:, None] * w[:, None]
+            J = np.zeros((n_res, n_par))
+            J[:n, :3] = np.einsum("mi,mij->mj", u, Mk)
+            for i, a in enumerate(anchors):
+                m = a_col == col[a]
+                J[:n][m, col[a]:col[a] + 3] = -u[m]
+                J[n + 3 * i:n + 3 * i + 3, col[a]:col[a] + 3] = linv[a]
+            J[n_res - 3:, :3] = lp_inv
+            return J
+        return res, jac
+
+    yaws = -math.pi + (np.arange(n_yaw) + 0.5) * (2 * math.pi / n_yaw)
+    pts, covs, logw = [], [], []
+    th0 = np.zeros(n_par)
+    th0[:3] = p_prior
+    for yaw in yaws:
+        res, jac = make(float(yaw))
+        try:
+            sol = least_squares(res, th0, jac=jac, method="lm", max_nfev=max_nfev * n_par)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        J = sol.jac
+        try:
+            C = np.linalg.inv(J.T @ J)[:3, :3]
+        except np.linalg.LinAlgError:
+            continue
+        sign, logdet = np.linalg.slogdet(C)
+        if sign <= 0 or not np.all(np.isfinite(sol.x)):
+            continue
+        pts.append(np.array([*sol.x[:3], yaw]))
+        covs.append(0.5 * (C + C.T))
+        logw.append(-sol.cost + 0.5 * logdet)        # sol.cost = half the squared sum
+    if not pts:
+        return None
+    logw = np.array(logw)
+    wts = np.exp(logw - logw.max())
+    wts /= wts.sum()
+    pts = np.array(pts)
+    mu_yaw = math.atan2(float(wts @ np.sin(pts[:, 3])), float(wts @ np.cos(pts[:, 3])))
+    pts[:, 3] = mu_yaw + wrap_angle(pts[:, 3] - mu_yaw)
+    q = (2 * math.pi / n_yaw) ** 2 / 12.0        # the grid's own quantisation variance
+
+    def moments(xs, Cs):
+        mean = wts @ xs
+        P = np.zeros((4, 4))
+        for wt, x, C in zip(wts, xs, Cs):
+            P[:3, :3] += wt * C
+            P += wt * np.outer(x - mean, x - mean)
+        P[3, 3] += q
+        return mean, 0.5 * (P + P.T)
+    mean0, P0 = moments(pts, covs)
+    ends, end_covs = [], []
+    for x, C in zip(pts, covs):
+        ends.append(np.array([*model.positions(x)[-1], x[3] + model.g[-1]]))
+        end_covs.append(model.M[-1] @ C @ model.M[-1].T)
+    mean_end, P_end = moments(np.array(ends), end_covs)
+    P0[3, 3] = min(P0[3, 3], YAW_UNINFORMED_VAR)
+    P_end[3, 3] = min(P_end[3, 3], YAW_UNINFORMED_VAR + q)
+    if Q_step is not None:
+        P_end = P_end + model.process_noise_at_end(mean0, np.asarray(Q_step, float))
+    mean0[3] = float(wrap_angle(mean0[3]))
+    mean_end[3] = float(wrap_angle(mean_end[3]))
+    best = int(np.argmax(wts))
+    x_map = np.array([*model.positions(pts[best])[-1], float(wrap_angle(pts[best][3] + model.g[-1]))])
+    return RangeFix(mean_end, 0.5 * (P_end + P_end.T), mean0, P0, float(-2 * logw.max()), n,
+                    int(np.sum(wts > 1e-3)), bool(P0[3, 3] < 0.5 * YAW_UNINFORMED_VAR),
+                    float(1.0 / np.sum(wts ** 2)), x_map)
+
+
+def is_spd_3(P) -> bool:
+    try:
+        np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return False
+    return bool(np.all(np.isfinite(P)))

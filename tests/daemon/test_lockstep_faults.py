@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import threading
 
+import numpy as np
 import pytest
 
 import planner.daemon as daemon_mod
 from flight.link import LinkConfig, SetpointStreamer, StreamerConfig, VehicleLink
 from planner.daemon import Daemon
 from planner.daemon_cli import FlightLinkAdapter
-from planner.peers import PeerBus, TickAck
+from planner.peers import PeerBus, Plan, TickAck
 from planner.ports import LockstepClock
 from sim.clock import ClockPublisher, TickBarrier
 from tests.daemon.helpers import TrackingVehicle, WAIT_S
@@ -31,7 +32,7 @@ WAITS_S = 1.0
 
 
 class Lockstep:
-    def __init__(self, rig, swarm):
+    def __init__(self, rig, swarm, start_at=0, first_ack=None):
         self.rig, self.swarm = rig, swarm
         cfg = config()
         self.veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
@@ -52,6 +53,12 @@ class Lockstep:
         assert wait(lambda: 2 in self.sim.alive() and 1 in bus.alive())
         self.bus = bus
         self.pub = ClockPublisher(self.sim, TS)
+        if start_at:            # a late (restarted) daemon: the swarm is at step start_at
+            self.peer.publish_tick(first_ack)
+            for k in range(start_at + 1):       # the publisher numbers its steps 0, 1, ...
+                self.clock(k)
+            assert wait(lambda: bus.latest_clock() is not None
+                        and bus.latest_clock().step == start_at)
         stop = threading.Event()
         th = threading.Thread(target=self.d.run, args=(stop,), daemon=True)
         th.start()
@@ -144,6 +151,29 @@ def test_a_daemon_behind_its_neighbours_does_not_wait_for_pruned_acknowledgement
                 and ls.sim.latest_ticks()[1].step == 99)
     ls.clock(3)
     assert ls.acked(3, 5.0), ls.d.counters()
+    assert ls.d.counters().get("lockstep.peer_timeout", 0) == 0
+
+
+def test_a_late_daemon_does_not_wait_for_messages_published_before_it_subscribed(rig):
+    """A restarted daemon: the neighbour's acknowledgements name its Plan seq 5, published
+    long before this daemon subscribed (it never arrives); newer ones are waited for."""
+    start = 40
+    ls = Lockstep(rig, "lsfault4", start_at=start,
+                  first_ack=TickAck(1, start - 1, (start - 1) * TS, -1.0, -1.0, 5))
+    assert ls.acked(start, 5.0), ls.d.counters()
+    ls.peer.publish_tick(TickAck(1, start, start * TS, -1.0, -1.0, 5))
+    for k in range(start + 1, start + 4):
+        ls.clock(k)
+        assert ls.acked(k, 5.0), (k, ls.d.counters())
+        ls.peer.publish_tick(TickAck(1, k, k * TS, -1.0, -1.0, 5))
+    # a newer plan named: waited for until it arrives
+    k = start + 4
+    ls.peer.publish_tick(TickAck(1, k - 1, (k - 1) * TS + 1e-3, -1.0, -1.0, 6))
+    ls.clock(k)
+    assert not ls.acked(k, WAITS_S)
+    ls.peer.publish_plan(Plan(1, 6, k * TS, 8.0, np.zeros((4, 6)), np.zeros(4),
+                              np.zeros((4, 4)), 3))
+    assert ls.acked(k, WAIT_S)
     assert ls.d.counters().get("lockstep.peer_timeout", 0) == 0
 
 

@@ -17,7 +17,8 @@ import time
 import numpy as np
 from scipy.stats import chi2
 
-from planner.daemon import JOIN_MAX_SIGMA_M, JOIN_MAX_WINDOW_S, SLEW_ACCEL_M_S2
+from planner.daemon import (JOIN_MAX_SIGMA_M, JOIN_MAX_WINDOW_S, JOIN_PROBE_S,
+                            JOIN_PROBE_SPEED_M_S, SLEW_ACCEL_M_S2)
 from planner.peers import LeaderTwist, Mode, Plan, State
 from tests.daemon.helpers import ScriptedRadio, TrackingVehicle, leader_frame
 from tests.daemon.test_failure_paths import config, setpoint_frd, wait
@@ -87,7 +88,8 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     t0 = time.monotonic()
     # it knows: joining (INIT, hovering), then fixed within the longest window
     assert wait(lambda: d.counters().get("join.started", 0) == 1, 10.0), d.counters()
-    assert wait(lambda: d.join_fix is not None, JOIN_MAX_WINDOW_S + 20.0), d.counters()
+    assert wait(lambda: d.join_fix is not None, JOIN_MAX_WINDOW_S + JOIN_PROBE_S + 20.0), \
+        d.counters()
     t_fix = time.monotonic() - t0
     fix = d.join_fix
     t_est = d.ekf.t0_s
@@ -98,19 +100,24 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     # acceptance bound unless the longest window was needed
     assert nees < chi2.ppf(0.999, 3), (err, fix.P, fix)
     assert fix.pos_sigma_max_m <= JOIN_MAX_SIGMA_M or fix.n_ranges > 0
-    # the hovering vehicle's yaw is unobservable from ranges: the fix says so
-    assert not fix.yaw_observed and fix.P[3, 3] > 3.0
+    # a hovering vehicle's yaw is unobservable from ranges: the daemon flew its probe
+    # (0.5 m/s forward, then back); the fix's yaw error is inside its own sigma (3.5 sigma:
+    # the grid posterior is not Gaussian; measured 1.5 rad error with sigma 1.4 rad, the
+    # probe in this weak geometry having said little)
+    assert d.counters().get("join.probes", 0) == 1, d.counters()
+    e_yaw = (fix.x[3] - true[3] + np.pi) % (2 * np.pi) - np.pi
+    assert abs(e_yaw) < 3.5 * np.sqrt(fix.P[3, 3]), (e_yaw, fix.P[3, 3])
     # nothing was published from the take-off prior: every State of vehicle 3 is from or
     # after the fix, and the first one is the fix
     assert wait(lambda: len(observer.latest_states()) >= 2)
     st3 = observer.latest_state(3)
     assert st3 is not None and st3.t_s >= t_est - 1e-6
     assert d.counters().get("join.hover_ticks", 0) > 20
-    # while joining it hovered: every setpoint so far zero (the vehicle hovered: the slew
-    # starts from its zero velocity)
-    n_join = len(vehicles[3].setpoints)
-    assert n_join > 10 and all(np.all(setpoint_frd(s) == 0)
-                               for s in vehicles[3].setpoints[:n_join // 2])
+    # while joining it hovered, then probed: the first setpoints zero (it hovered: the slew
+    # starts from its zero velocity), none faster than the probe's 0.5 m/s
+    join_sps = np.array([setpoint_frd(s) for s in vehicles[3].setpoints])
+    assert len(join_sps) > 20 and np.all(join_sps[:10] == 0)
+    assert np.abs(join_sps).max() <= JOIN_PROBE_SPEED_M_S + 1e-6
     # then it plans and flies, rate-limited: the command changes by at most SLEW_ACCEL
     # (1 m/s^2) per second of daemon time; a command goes out up to one stream period
     # (50 ms) after its tick, and loopback adds jitter: between two received setpoints

@@ -16,7 +16,8 @@ import pytest
 from scipy.stats import chi2
 
 from planner.model import wrap_angle
-from planner.rejoin import YAW_UNINFORMED_VAR, WindowModel, WindowRange, fix_from_ranges
+from planner.rejoin import (YAW_UNINFORMED_VAR, WindowModel, WindowRange, fix_from_ranges,
+                            fix_yaw_from_probe)
 
 DT = 0.05
 K = 40                     # a 2 s window
@@ -24,7 +25,7 @@ R_VAR = 0.03               # the SITL radio's range variance, m^2
 P_J = np.diag([0.02, 0.02, 0.03])   # the neighbour's broadcast covariance (converged EKF)
 
 
-def simulate(rng, *, own_moves=True, z_spread=True, K=K, n=3):
+def simulate(rng, *, own_moves=True, z_spread=True, K=K, n=3, probe=False):
     """World poses (K+1, n vehicles, 4) and the body twists of each step (K, n, 4):
     0 the leader, 1 the rejoining follower i, 2 (and 3) other followers."""
     poses = np.zeros((K + 1, n, 4))
@@ -40,6 +41,9 @@ def simulate(rng, *, own_moves=True, z_spread=True, K=K, n=3):
     if own_moves:
         tw[:, 1] = np.stack([0.6 * np.cos(0.7 * t), 0.5 * np.ones(K), 0.1 * np.ones(K),
                              -0.3 * np.ones(K)], axis=1)
+    if probe:            # the daemon's join probe: 0.3 m/s forward, then back, body frame
+        tw[:, 1] = 0.0
+        tw[:, 1, 0] = np.where(np.arange(K) < K // 2, 0.3, -0.3)
     tw[:, 2] = np.stack([0.3 * np.ones(K), -0.4 * np.ones(K), np.zeros(K), 0.2 * np.ones(K)],
                         axis=1)
     if n > 3:
@@ -180,6 +184,36 @@ def test_with_three_anchors_the_covariance_is_not_over_confident_monte_carlo_nee
     assert mean <= hi, (mean, lo, hi)
     if own_moves:
         assert lo <= mean, (mean, lo, hi)
+
+
+def test_the_probe_fix_of_yaw_is_consistent_with_two_anchors_monte_carlo_nees():
+    """The daemon's probe (3 s: 0.3 m/s forward, then back) with two anchors (leader and one
+    follower: a 3-vehicle swarm) and a position prior as a hover fix gives it (drawn from
+    its covariance about the truth): over 20 windows the mean NEES (d = 4) is inside the
+    two-sided 99 % interval of chi2(80) / 20, and every yaw error inside 4 sigma."""
+    rng = np.random.default_rng(11)
+    k = 60
+    poses, tw = simulate(rng, own_moves=False, probe=True, K=k)
+    true0 = leader_frame(poses[0, 0], poses[0, 1])
+    true = leader_frame(poses[k, 0], poses[k, 1])
+    P_prior = np.diag([0.08, 0.08, 0.15])
+    vals = []
+    import tests.unit.test_rejoin as me
+    old_k, me.K = me.K, k
+    try:
+        for _ in range(20):
+            inputs, rs = window(rng, poses, tw)
+            p_prior = true0[:3] + rng.multivariate_normal(np.zeros(3), P_prior)
+            fix = fix_yaw_from_probe(inputs, DT, rs, p_prior, P_prior)
+            err = fix.x - true
+            err[3] = wrap_angle(err[3])
+            assert abs(err[3]) < 4 * math.sqrt(fix.P[3, 3]), (err, fix.P)
+            vals.append(float(err @ np.linalg.solve(fix.P, err)))
+    finally:
+        me.K = old_k
+    mean = float(np.mean(vals))
+    lo, hi = chi2.ppf([0.005, 0.995], 80) / 20
+    assert lo <= mean <= hi, (mean, lo, hi, vals)
 
 
 def test_no_usable_range_gives_none_and_nan_never_enters():
