@@ -5,6 +5,8 @@ SPEC grammar, one fault per ``--fault`` (repeatable)::
     KIND:key=value[,key=value...]
 
     kill:vehicle=V,at=T                  SIGKILL daemon V at mission time T
+    restart:vehicle=V,at=T[,after=D]     SIGKILL daemon V at T, start a fresh `cg-planner run`
+                                         for it at T + D (default 1 s): it rejoins
     freeze:vehicle=V,at=T,for=D          SIGSTOP daemon V at T, SIGCONT at T + D
     mavlink-loss:vehicle=V,at=T,for=D    the tap drops every MAVLink packet between
                                          vehicle V's autopilot and its daemon in [T, T + D)
@@ -44,7 +46,7 @@ from dataclasses import dataclass
 from planner.fault_injection import (SolverFaultSpec, ZenohFaultSpec, number as _number,
                                      parse_keys, split_spec)
 
-__all__ = ["KillFault", "FreezeFault", "MavlinkLossFault", "RangeDropoutFault",
+__all__ = ["KillFault", "RestartFault", "FreezeFault", "MavlinkLossFault", "RangeDropoutFault",
            "RangeOutlierFault", "ZenohFault", "SolverFault", "ClockJumpFault", "Fault",
            "DAEMON_SIDE", "parse_fault", "fault_arg", "check_faults", "fault_spec",
            "daemon_spec"]
@@ -59,6 +61,20 @@ class KillFault:
     @property
     def end_s(self) -> float:
         return math.inf
+
+
+@dataclass(frozen=True)
+class RestartFault:
+    """SIGKILL at ``at_s``, a new daemon process for the vehicle at ``at_s + after_s``."""
+
+    vehicle: int
+    at_s: float
+    after_s: float = 1.0
+    kind = "restart"
+
+    @property
+    def end_s(self) -> float:
+        return self.at_s + self.after_s
 
 
 class _Interval:
@@ -155,13 +171,14 @@ class ClockJumpFault:
         return math.inf
 
 
-Fault = (KillFault | FreezeFault | MavlinkLossFault | RangeDropoutFault | RangeOutlierFault
+Fault = (KillFault | RestartFault | FreezeFault | MavlinkLossFault | RangeDropoutFault | RangeOutlierFault
          | ZenohFault | SolverFault | ClockJumpFault)
 #: the kinds that act inside the daemons (cg-planner run --test-fault)
 DAEMON_SIDE = (ZenohFault, SolverFault)
 
 _KEYS = {
     "kill": ({"vehicle", "at"}, set()),
+    "restart": ({"vehicle", "at"}, {"after"}),
     "freeze": ({"vehicle", "at", "for"}, set()),
     "mavlink-loss": ({"vehicle", "at", "for"}, set()),
     "range-dropout": ({"at", "for"}, {"pair"}),
@@ -212,6 +229,9 @@ def parse_fault(text: str) -> Fault:
 
     if kind == "kill":
         return KillFault(vehicle(), number("at"))
+    if kind == "restart":
+        return RestartFault(vehicle(), number("at"),
+                            number("after", lo_open=True) if "after" in kv else 1.0)
     if kind == "freeze":
         return FreezeFault(vehicle(), number("at"), number("for", lo_open=True))
     if kind == "mavlink-loss":
@@ -282,7 +302,10 @@ def check_faults(faults, n_robots: int, duration_s: float, realtime: bool = Fals
         if isinstance(f, FreezeFault) and f.end_s >= duration_s:
             raise ValueError(f"fault {fault_spec(f)}: the freeze must end before the mission "
                              f"ends ({duration_s:g} s), so the daemon can be stopped cleanly")
-        if isinstance(f, (KillFault, FreezeFault)):
+        if isinstance(f, RestartFault) and f.end_s >= duration_s:
+            raise ValueError(f"fault {fault_spec(f)}: the restart must come before the mission "
+                             f"ends ({duration_s:g} s)")
+        if isinstance(f, (KillFault, FreezeFault, RestartFault)):
             for g in busy.get(f.vehicle, []):
                 if f.at_s < g.end_s and g.at_s < f.end_s:
                     raise ValueError(f"faults {fault_spec(g)} and {fault_spec(f)} overlap on "
@@ -307,6 +330,8 @@ def fault_spec(f: Fault) -> str:
     """The canonical SPEC of a fault (round-trips through :func:`parse_fault`)."""
     if isinstance(f, KillFault):
         return f"kill:vehicle={f.vehicle},at={f.at_s:g}"
+    if isinstance(f, RestartFault):
+        return f"restart:vehicle={f.vehicle},at={f.at_s:g},after={f.after_s:g}"
     if isinstance(f, (FreezeFault, MavlinkLossFault)):
         return f"{f.kind}:vehicle={f.vehicle},at={f.at_s:g},for={f.for_s:g}"
     pair = f",pair={f.pair[0]}-{f.pair[1]}" if getattr(f, "pair", None) else ""

@@ -57,8 +57,8 @@ from sim.autopilot import AutopilotConfig, FlightMode, LandedState
 from sim.clock import ClockPublisher, Pacer, TickBarrier
 from sim.experiment import P0_DIAG, initial_configurations, markdown_table, summarize
 from sim.faults import (DAEMON_SIDE, ClockJumpFault, FreezeFault, KillFault, MavlinkLossFault,
-                        RangeDropoutFault, RangeOutlierFault, check_faults, daemon_spec,
-                        fault_arg, fault_spec)
+                        RangeDropoutFault, RangeOutlierFault, RestartFault, check_faults,
+                        daemon_spec, fault_arg, fault_spec)
 from sim.radio import RadioDriver
 from sim.radio_model import RadioConfig, RangingRadioModel
 from sim.vehicles import FleetConfig, SitlFleet
@@ -460,6 +460,8 @@ class SitlRun:
         self.fault_events: list[dict] = []
         self.killed: set[int] = set()
         self.frozen: set[int] = set()
+        self._daemon_cmds: dict[int, tuple[list, dict]] = {}   # restart: how each was started
+        self.restarting: dict[int, int] = {}    # restarted, not yet acknowledged: spawn step
         self._fault_done: set[tuple[int, str]] = set()
         self._jump_ranges0: dict[int, int] = {}
         self.ap_modes: dict[int, list] = {v: [] for v in self.ids}
@@ -697,6 +699,7 @@ class SitlRun:
             for i, f in enumerate(cfg.faults):     # test-only faults inside the daemon
                 if isinstance(f, DAEMON_SIDE) and f.vehicle in (None, vid):
                     cmd += ["--test-fault", daemon_spec(f, seed=1000 * cfg.seed + i)]
+            self._daemon_cmds[vid] = (cmd, env)
             with open(logp, "w") as fh:
                 proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
                                         stdin=subprocess.DEVNULL, cwd=ROOT, env=env,
@@ -842,7 +845,7 @@ class SitlRun:
             if (k, "start") not in self._fault_done and t_m >= f.at_s - 1e-9:
                 self._fault_done.add((k, "start"))
                 d = self._daemon(f.vehicle)
-                if isinstance(f, KillFault):
+                if isinstance(f, (KillFault, RestartFault)):
                     self.killed.add(f.vehicle)
                     self.barrier.release(f.vehicle)
                     tap.held = True
@@ -872,6 +875,8 @@ class SitlRun:
                 if isinstance(f, FreezeFault):
                     self._thaw(f.vehicle)
                     self._event(t_m, f, "daemon resumed (SIGCONT)", vehicle=f.vehicle)
+                elif isinstance(f, RestartFault):
+                    self._restart(f, t_m)
                 else:
                     tap.link_lost = False
                     self._event(t_m, f, "MAVLink link restored", vehicle=f.vehicle,
@@ -888,6 +893,36 @@ class SitlRun:
         except ProcessLookupError:
             pass
 
+    def _restart(self, f: RestartFault, t_m: float) -> None:
+        """A fresh `cg-planner run` for the killed vehicle (the same command, its own log):
+        its death is an error again; it stays out of the barrier until it acknowledges a
+        step of its own (it joins a flight in progress: docs/daemon.md)."""
+        vid = f.vehicle
+        cmd, env = self._daemon_cmds[vid]
+        old = self._daemon(vid)
+        logp = self.out / f"daemon{vid}.restart.log"
+        with open(logp, "w") as fh:
+            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, cwd=ROOT, env=env,
+                                    start_new_session=True)
+        self.daemons[self.daemons.index(old)] = DaemonProcess(vid, proc, logp, old.stats_path)
+        self.killed.discard(vid)
+        self.taps[vid - 1].held = False
+        self.restarting[vid] = self.clock.step
+        self._event(t_m, f, "daemon restarted", vehicle=vid, pid=proc.pid)
+
+    def _check_restarts(self, t_m: float) -> None:
+        ticks = self.bus.latest_ticks()     # the barrier ignores released daemons' acks
+        for vid, step0 in list(self.restarting.items()):
+            got = ticks[vid].step if vid in ticks else -1
+            if got >= step0:      # its own acknowledgement (no stand-ins since the spawn)
+                del self.restarting[vid]
+                self.barrier.rejoin(vid)
+                f = next(g for g in self.cfg.faults
+                         if isinstance(g, RestartFault) and g.vehicle == vid)
+                self._event(t_m, f, "restarted daemon back in the barrier", vehicle=vid,
+                            first_ack_step=got)
+
     def _stand_in_acks(self, clock) -> None:
         """Lockstep: for each daemon out of the barrier (killed or frozen by the plan),
         acknowledge ``clock``'s step in its name, naming the same State, twist and Plan as
@@ -896,7 +931,11 @@ class SitlRun:
         time per step); this simulation-only message tells them the step has nothing new
         from that vehicle, which is what they would see on hardware (no barrier): its last
         messages, then nothing; they drop it by their own ``safety.neighbour_timeout_s``."""
+        if self.restarting:
+            self._check_restarts(clock.t_s - self.offset_s - self.t_handover)
         for vid in sorted(self.barrier.released()):
+            if vid in self.restarting:   # its own process is starting: no stand-ins
+                continue
             last = self.barrier.last_ack(vid)
             ack = TickAck(vid, clock.step, clock.t_s,
                           last.state_t_s if last else -1.0, last.twist_t_s if last else -1.0,
