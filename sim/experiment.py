@@ -33,7 +33,7 @@ from planner.spline import InputSpline
 from sim.kinematic import METRICS, EpisodeConfig, experiment_planner, plan_episode, replay
 
 __all__ = ["Protocol", "initial_configurations", "random_paths", "run_protocol", "summarize",
-           "markdown_table", "register"]
+           "markdown_table", "register", "task_inputs", "refly"]
 
 log = logging.getLogger(__name__)
 
@@ -131,9 +131,9 @@ def random_paths(rng, n_robots: int, cfg: EpisodeConfig, vz_scale: float) -> lis
     return plans
 
 
-def _task(args):
-    """One (configuration, path, metric): plan once, replay with every initial condition."""
-    proto, ci, pi, metric = args
+def task_inputs(proto: Protocol, ci: int, pi: int, metric: str):
+    """The seeded inputs of one (configuration, path, metric) task: (q0, initial plans, EKF
+    initial conditions, noise generator), as every run of the protocol draws them."""
     q0 = initial_configurations(proto.n_robots, proto.n_configs)[ci]
     path_rng = np.random.default_rng([proto.seed, ci, pi])
     plans = random_paths(path_rng, proto.n_robots, proto.episode, proto.vz_scale)
@@ -142,6 +142,27 @@ def _task(args):
     inits = [x_true0 + init_rng.normal(size=x_true0.shape) * np.sqrt(P0_DIAG)
              for _ in range(proto.n_inits)]
     noise_rng = np.random.default_rng([proto.seed, ci, pi, METRICS.index(metric)])
+    return q0, plans, inits, noise_rng
+
+
+def refly(proto: Protocol, ci: int, pi: int, metric: str):
+    """Re-fly one task's closed loop (optimized metrics) with ``plan_episode``'s diagnostics.
+
+    Returns (PlannedEpisode, diagnostics).  Deterministic for a fixed BLAS thread count
+    (``cg-sim`` sets one thread; other counts change the last bits and the closed loop is
+    chaotic) and as long as no solve hits the wall cap.
+    """
+    if metric == "random":
+        raise ValueError("refly: the random baseline has no closed loop")
+    q0, plans, inits, noise_rng = task_inputs(proto, ci, pi, metric)
+    diag: dict = {}
+    return plan_episode(q0, plans, metric, inits[0], noise_rng, proto.episode, diag), diag
+
+
+def _task(args):
+    """One (configuration, path, metric): plan once, replay with every initial condition."""
+    proto, ci, pi, metric = args
+    q0, plans, inits, noise_rng = task_inputs(proto, ci, pi, metric)
     start = time.perf_counter()
     if metric == "random":
         k = proto.episode.n_steps

@@ -123,3 +123,13 @@ def test_a_tree_edge_found_beyond_keep_within_is_held_not_dropped():
     d01 = np.linalg.norm(ep.true_poses[:, 1, :3] - ep.true_poses[:, 0, :3], axis=1)
     # never longer than at the start (plus what the estimates' error allows), shorter at tf
     assert d01.max() <= 6.5 + 0.1 and d01[-1] <= 6.5 - 0.5
+
+
+def test_refly_reproduces_the_protocols_flight(tiny_run):
+    records, _ = tiny_run
+    ep, diag = ex.refly(TINY, 0, 0, "same")
+    rec = next(r for r in records if r["metric"] == "same")
+    assert ep.solve_status == rec["solve_status"] and ep.guard_events == rec["guard"]
+    assert len(diag["solves"]) == rec["n_solves"] and diag["x_hat"].shape[0] == ep.inputs.shape[0] + 1
+    with pytest.raises(ValueError, match="random"):
+        ex.refly(TINY, 0, 0, "random")
