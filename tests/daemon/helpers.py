@@ -190,6 +190,7 @@ plan_max_age_s = {plan_age}
 neighbour_plan_max_age_s = 4.0
 brake_s = {brake}
 hold_s = {hold}
+after_hold = "{after_hold}"
 
 [daemon]
 status_period_s = 0.25
@@ -199,9 +200,10 @@ status_period_s = 0.25
 
 def write_config(path: Path, x0: dict[int, tuple], ids=(1, 2, 3), *, horizon=8.0, replan=1.5,
                  max_solve=2.0, deadline=3.0, plan_age=5.0, brake=0.5, hold=0.5,
-                 extra: str = "") -> Path:
+                 after_hold="stop_stream", extra: str = "") -> Path:
     veh = "".join(f"\n[vehicles.{i}]\nx0 = {list(map(float, x))}\n" for i, x in x0.items())
     path.write_text(FAST_TOML.format(ids=list(ids), horizon=horizon, replan=replan,
                                      max_solve=max_solve, deadline=deadline, plan_age=plan_age,
-                                     brake=brake, hold=hold, vehicles=veh) + extra)
+                                     brake=brake, hold=hold, after_hold=after_hold,
+                                     vehicles=veh) + extra)
     return path

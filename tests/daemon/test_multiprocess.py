@@ -55,11 +55,13 @@ def estimate_errors(observer, vehicles):
     return out
 
 
-# Known intermittent failure (seen in 2 of 4 full-suite runs on the 2-core machine): a
-# follower's decentralized EKF fed by the leader's ranges alone diverged (23 m error), or a
-# vehicle was still HOLDING when the check ran.  It stays in the suite and reports XFAIL /
-# XPASS; it is not counted as a pass (closing note of session 1, issues 3 and 7).
-@pytest.mark.xfail(strict=False, reason="intermittent EKF divergence / late engagement under load")
+# Once an intermittent failure (2 of 4 full-suite runs, session 1; 2 of 3 runs of this file
+# at load 13-16, this session): (a) a vehicle was still HOLDING when the check ran: under load
+# solves time out, the plan expired and the default after_hold = "stop_stream" latched
+# HOLDING for good; the test now holds zero velocity after a hold (after_hold = "hold"), so
+# the next accepted plan flies again; (b) the followers' EKFs diverged together (1.6-2.4 m
+# with trace(P) 0.2-0.27): the leader's twist arrived late and was replaced by zero; it is
+# now held while the leader is a neighbour (planner.daemon._twist_for, twist.held).
 @pytest.mark.parametrize("n", [2, 3])
 def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig):
     ids = tuple(range(1, n + 1))
@@ -67,7 +69,8 @@ def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig)
     hub = rig.hub
     observer = rig.bus(swarm)              # listens on the hub endpoint (first config)
     radio_bus = rig.bus(swarm)
-    cfg_path = write_config(tmp_path / "swarm.toml", {i: X0[i] for i in ids if i != 1}, ids)
+    cfg_path = write_config(tmp_path / "swarm.toml", {i: X0[i] for i in ids if i != 1}, ids,
+                            after_hold="hold")
     vehicles = {i: rig.vehicle(TrackingVehicle(i, TRUE_POSES[i])) for i in ids}
     radio = ScriptedRadio(radio_bus, vehicles, seed=n).start()
     rig.stack.callback(radio.stop)
