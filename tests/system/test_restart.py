@@ -33,7 +33,7 @@ from scipy.stats import chi2
 from planner.config import PlanningSection
 from planner.daemon import JOIN_MAX_SIGMA_M, SLEW_ACCEL_M_S2
 from planner.rejoin import YAW_UNINFORMED_VAR
-from sim.faults import RestartFault, fault_spec, parse_fault
+from sim.faults import RestartFault, check_faults, fault_spec, parse_fault
 from sim.runner import RunConfig, SitlRun
 
 TS = RunConfig().clock_period_s
@@ -65,6 +65,13 @@ def test_restart_specs_parse_and_check():
     f = parse_fault("restart:vehicle=3,at=2,after=0.5")
     assert f == RestartFault(3, 2.0, 0.5) and parse_fault(fault_spec(f)) == f
     assert parse_fault("restart:vehicle=2,at=4").after_s == 1.0
+    with pytest.raises(ValueError, match="after must be finite and > 0"):
+        parse_fault("restart:vehicle=2,at=4,after=0")
+    with pytest.raises(ValueError, match="the restart must come before the mission ends"):
+        check_faults([RestartFault(2, 4.0, 2.0)], 3, 5.0)
+    with pytest.raises(ValueError, match="overlap"):
+        check_faults([RestartFault(2, 1.0, 2.0), parse_fault("freeze:vehicle=2,at=2,for=1")],
+                     3, 10.0)
 
 
 def test_a_restarted_daemon_rejoins_with_an_honest_estimate_and_no_command_jump(restart_run):
