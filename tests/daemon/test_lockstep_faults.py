@@ -167,8 +167,10 @@ def test_a_late_daemon_does_not_wait_for_messages_published_before_it_subscribed
         assert ls.acked(k, 5.0), (k, ls.d.counters())
         ls.peer.publish_tick(TickAck(1, k, k * TS, -1.0, -1.0, 5))
     # a newer plan named: waited for until it arrives
-    k = start + 4
-    ls.peer.publish_tick(TickAck(1, k - 1, (k - 1) * TS + 1e-3, -1.0, -1.0, 6))
+    k = start + 5
+    ls.clock(k - 1)
+    assert ls.acked(k - 1, 5.0)
+    ls.peer.publish_tick(TickAck(1, k - 1, (k - 1) * TS, -1.0, -1.0, 6))
     ls.clock(k)
     assert not ls.acked(k, WAITS_S)
     ls.peer.publish_plan(Plan(1, 6, k * TS, 8.0, np.zeros((4, 6)), np.zeros(4),
