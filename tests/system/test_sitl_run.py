@@ -119,6 +119,23 @@ def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(seeded_r
 _WALL_KEYS = ("wall_s", "solve_time_median_s", "modes_at_mission_end")
 
 
+def _daemon_differences(out_a, out_b) -> dict:
+    """What the two runs' daemons counted differently: where a divergence started."""
+    diff = {}
+    for path in sorted(out_a.glob("daemon*.json")):
+        other = out_b / path.name
+        if not other.exists():
+            diff[path.name] = "missing in the twin"
+            continue
+        ca = json.loads(path.read_text()).get("counters", {})
+        cb = json.loads(other.read_text()).get("counters", {})
+        d = {k: (ca.get(k), cb.get(k)) for k in sorted(set(ca) | set(cb))
+             if ca.get(k) != cb.get(k) and not k.startswith(("cpu.", "mavlink."))}
+        if d:
+            diff[path.name] = d
+    return diff
+
+
 @pytest.mark.slow
 def test_a_seeded_lockstep_run_is_reproducible(seeded_run):
     _, first, out_a, (rc, err, out_b) = seeded_run
@@ -126,7 +143,8 @@ def test_a_seeded_lockstep_run_is_reproducible(seeded_run):
     a, b = np.load(out_a / "recording.npz"), np.load(out_b / "recording.npz")
     assert sorted(a.files) == sorted(b.files)
     for key in a.files:     # truth every 10 ms, every State, every setpoint: bit for bit
-        assert a[key].shape == b[key].shape and np.array_equal(a[key], b[key]), key
+        assert a[key].shape == b[key].shape and np.array_equal(a[key], b[key]), \
+            (key, a[key].shape, b[key].shape, _daemon_differences(out_a, out_b))
     assert (out_a / "plans.json").read_text() == (out_b / "plans.json").read_text()
     twin = json.loads((out_b / "run.json").read_text())["record"]
     mine = json.loads(json.dumps(_jsonable(first.record)))
