@@ -436,19 +436,27 @@ def _own_positions(sc: Scenario, ctrl_flat: np.ndarray) -> np.ndarray:
 
 def _constraint_values(sc: Scenario, ctrl_flat: np.ndarray, nbr_pos: list, tree: list,
                        clear: list | None = None) -> np.ndarray:
-    """Same rows as the planner's: d - (yl + clearance + L h / 4) >= 0 at every sample after
-    the present (sample 0, which no decision changes, is left out as in the planner) and
-    neighbour, keep_within - d >= 0 on tree edges."""
+    """Same rows as the planner's (planner.optimize): at every sample after the present
+    (sample 0, which no decision changes, is left out as in the planner) and neighbour,
+    ``d - (yl + clearance + L h / 4) - lb >= 0`` with the separation rule's lower bound
+    ``lb`` (``PlannerConfig.collision_lower_bounds``: a pair found too close must separate),
+    and on tree edges ``max(keep_within, d0 - v_sep t) - d >= 0`` (an edge found too long
+    must shrink)."""
     cfg = sc.cfg
-    own = _own_positions(sc, ctrl_flat)[1:]
+    own_all = _own_positions(sc, ctrl_flat)
+    own = own_all[1:]
     h = sc.horizon_s / cfg.n_steps
     required = cfg.collision_m + cfg.max_closing_speed_m_s * h / 4.0
+    t_s = 0.5 * h * np.arange(1, cfg.n_samples)
     rows = []
     for k, (pos, is_tree) in enumerate(zip(nbr_pos, tree)):
+        clearance = clear[k] if clear else 0.0
+        d0 = float(np.linalg.norm(own_all[0] - pos[0]))
         d = np.linalg.norm(own - pos[1:], axis=1)
-        rows.append(d - required - (clear[k] if clear else 0.0))
+        rows.append(d - required - clearance
+                    - cfg.collision_lower_bounds(d0, clearance, sc.horizon_s))
         if is_tree:
-            rows.append(cfg.keep_within_m - d)
+            rows.append(np.maximum(cfg.keep_within_m, d0 - cfg.separation_speed_m_s * t_s) - d)
     return np.concatenate(rows)
 
 

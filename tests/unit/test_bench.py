@@ -72,3 +72,40 @@ def test_bench_json_to_stdout(capsys):
     report = json.loads(captured.out)
     assert report["gramian"][0]["wall"]["median_s"] > 0
     assert "constructability_gramian" in captured.err
+
+
+def test_the_baselines_constraint_rows_are_the_planners():
+    """planner.bench evaluates the collision/connectivity rows in numpy for the SLSQP
+    baseline and the violation column; they must be the planner's rows, including its
+    separation and edge-shrink rules (checked on a scenario with a pair found too close and
+    a tree edge found too long, against the planner's own single-shooting rows)."""
+    import numpy as np
+
+    from planner import bench as B
+    from planner.optimize import LocalPlanner, Objective, Role, _build_local, _flat
+
+    rng = np.random.default_rng(5)
+    sc = B.local_scenario(rng, 2)
+    others = [j for j in range(sc.n_robots) if j != sc.me]
+    poses = sc.poses.copy()
+    poses[others[0], :3] = poses[sc.me, :3] + [1.2, 0.0, 0.0]           # inside yl + margin
+    poses[others[1], :3] = poses[sc.me, :3] + [0.0, -6.5, 0.0]          # beyond keep_within
+    sc = B.replace(sc, poses=poses, parent={sc.me: others[1]})   # the long edge is the tree's
+    nbrs = sc.neighbours()
+    assert [nb.tree_edge for nb in nbrs] == [False, True]
+    planner = LocalPlanner(sc.cfg, Role.FOLLOWER, 2, Objective.SAME)
+    values, lbg = planner.parameters(*sc.solve_args())
+    built = _build_local(sc.cfg, Role.FOLLOWER, 2, Objective.SAME)
+    c = _flat(B.random_plan(rng, 0.0, B.TF_S, sc.cfg.n_ctrl, 1.0).control_points)
+    g = np.asarray(built.constraints_fn(c, built.params.pack(values))).ravel() - lbg
+    pos = [B.predict_poses(nb.pose0, nb.plan, sc.t0_s, sc.horizon_s, sc.cfg.n_steps)[:, :3]
+           for nb in nbrs]
+    ours = B._constraint_values(sc, c, pos, [nb.tree_edge for nb in nbrs],
+                                [nb.clearance_m for nb in nbrs])
+    n_con = sc.cfg.n_samples - 1           # per slot: collision rows, then connectivity rows
+    planner_rows = np.concatenate([g[2 * k * n_con:(2 * k + (2 if nb.tree_edge else 1)) * n_con]
+                                   for k, nb in enumerate(nbrs)])
+    # the rules are in play: the close pair's bound is relaxed, the long edge's too
+    assert np.min(sc.cfg.collision_lower_bounds(1.2, 0.0, sc.horizon_s)) < 0
+    assert ours.shape == planner_rows.shape
+    assert np.allclose(ours, planner_rows, atol=1e-9)
