@@ -918,6 +918,8 @@ class SitlRun:
             if got >= step0:      # its own acknowledgement (no stand-ins since the spawn)
                 del self.restarting[vid]
                 self.barrier.rejoin(vid)
+                # its ack may already be of the step the barrier waits for: count it
+                self.barrier.on_message(ticks[vid])
                 f = next(g for g in self.cfg.faults
                          if isinstance(g, RestartFault) and g.vehicle == vid)
                 self._event(t_m, f, "restarted daemon back in the barrier", vehicle=vid,
