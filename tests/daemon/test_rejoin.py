@@ -141,12 +141,9 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     print(f"fix after {t_fix:.1f} s: error {np.linalg.norm(err):.2f} m, nees {nees:.2f}, "
           f"sigma_max {fix.pos_sigma_max_m:.2f} m, {fix.n_ranges} ranges, {fix.n_modes} modes")
     # the fix's covariance holds its error (99.9 % of chi2(3)).  Known to fail in about half
-    # of the runs on the loaded machine (NEES 24-7000); probable cause (not verified step by
-    # step): the scripted neighbour's States come
-    # late under load, the window's ranges to it are dropped (older than
-    # neighbour_state_max_age_s), and with the leader as the only anchor, everyone near one
-    # height, the hover fix sits at the z = 0 critical point with a small covariance
-    # (docs/daemon.md, "Not done").  Reported as XFAIL with the figures, not hidden.
+    # of the runs (NEES 24-7000, at load 3-13 alike): z off by 0.8-1.5 m, the estimate near
+    # z = 0, with a small covariance; cause not established (docs/daemon.md, "Not done").
+    # Reported as XFAIL with the figures, not hidden; every other assertion is strict.
     if nees >= chi2.ppf(0.999, 3):
         pytest.xfail(f"rejoin fix over-confident: NEES {nees:.1f}, error {err}, "
                      f"sigma_max {fix.pos_sigma_max_m:.2f} m, {fix.n_ranges} ranges")
