@@ -1225,11 +1225,13 @@ class Daemon:
         job = SolveJob(now, horizon, pose0, own_prior, tuple(infos), x_hat, P, initial)
         if self.worker.submit(job):
             self._counters["solve.submitted"] += 1
-            # the next replan on the swarm's common grid k T_r of daemon time (the paper's
-            # and sim.kinematic's synchronous replanning): in lockstep every daemon's solve
-            # then falls in the same tick and they run in parallel (docs/performance.md)
-            self._next_replan_s = (math.floor(now / pc.replan_period_s + 1e-6) + 1) * \
-                pc.replan_period_s
+            # lockstep: the next replan on the swarm's common grid k T_r of simulation time
+            # (the paper's and sim.kinematic's synchronous replanning), so that every
+            # daemon's solve falls in the same tick and they run in parallel
+            # (docs/performance.md); on wall clocks T_r after this submission, as before
+            self._next_replan_s = ((math.floor(now / pc.replan_period_s + 1e-6) + 1)
+                                   * pc.replan_period_s if self.lockstep
+                                   else now + pc.replan_period_s)
             if self.lockstep:
                 # the solve takes no simulation time: the tick waits for it (docs/daemon.md)
                 if not self.worker.wait_idle(LOCKSTEP_SOLVE_TIMEOUT_S):
@@ -1258,6 +1260,8 @@ class Daemon:
             self._solver_ok = False
             return
         self._counters["solve.accepted"] += 1
+        if not res.status.converged:          # a capped solve's feasible iterate (FEASIBLE)
+            self._counters[f"solve.accepted_{res.status.value}"] += 1
         self._solver_ok = True
         self.plan = res.plan
         self._plan_seq += 1
