@@ -162,3 +162,22 @@ def test_reordered_states_are_refused_as_replays_by_every_receiver(zenoh_run):
     for vid in (1, 2):
         assert _c(faults, vid, "state.rejected.stale_replayed") == n
     assert faults["observer_counters"]["state.rejected.stale_replayed"] == n
+
+
+def test_the_run_records_lose_nothing_that_was_received_under_faults(zenoh_run):
+    """What the run's observer accepted is exactly what its records hold, although 30 % of
+    one vehicle's plans and states were dropped, plans delayed and states reordered: every
+    accepted Plan is in plans.json, every accepted State in recording.npz; what it received
+    and refused (the reordered states, as replays) is counted, not recorded."""
+    res, faults, plans = zenoh_run
+    observed = faults["observer_counters"]
+    recording = next(f for f in res.files if f.endswith("recording.npz"))
+    n_states = np.load(recording)["state_t"].size
+    for kind, recorded in (("state", n_states), ("plan", len(plans))):
+        received, accepted = observed.get(f"{kind}.received", 0), observed.get(f"{kind}.accepted", 0)
+        refused = sum(v for k, v in observed.items() if k.startswith(f"{kind}.rejected."))
+        assert accepted == recorded > 0, (kind, observed, recorded)
+        assert received == accepted + refused, (kind, observed)
+    # the reordered states, refused as replays
+    assert observed.get("state.rejected.stale_replayed", 0) > 0, observed
+    assert res.record["n_states"] == n_states and res.record["n_plans"] == len(plans)

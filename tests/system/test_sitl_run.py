@@ -119,6 +119,28 @@ def test_seeded_three_vehicle_lockstep_run_reduces_the_estimation_error(seeded_r
 _WALL_KEYS = ("wall_s", "solve_time_median_s", "modes_at_mission_end")
 
 
+@pytest.mark.slow
+def test_the_run_records_lose_nothing_that_was_received(seeded_run):
+    """Every State and Plan the daemons published reached the run's observer, was accepted
+    (lockstep: nothing is lost on loopback, and nothing valid is refused), and is in the
+    run's records: recording.npz holds every State, plans.json every Plan."""
+    run, _, out, _ = seeded_run
+    recording = np.load(out / "recording.npz")
+    plans = json.loads((out / "plans.json").read_text())
+    daemons = [json.loads(p.read_text())["counters"] for p in sorted(out.glob("daemon*.json"))]
+    assert len(daemons) == 3
+    observed = run.bus.counters()         # the observer's bus, read after the run closed it
+    for kind, recorded in (("state", recording["state_t"].size), ("plan", len(plans))):
+        published = sum(c.get(f"{kind}.published", 0) for c in daemons)
+        assert published > 0, kind
+        assert observed.get(f"{kind}.received") == observed.get(f"{kind}.accepted") \
+            == published == recorded, (kind, observed, published, recorded)
+    assert not [k for k in observed if k.startswith(("state.rejected", "plan.rejected"))]
+    # every recorded State is a distinct message (no duplicates padding the count)
+    keys = set(zip(recording["state_vehicle"].tolist(), recording["state_t"].tolist()))
+    assert len(keys) == recording["state_t"].size
+
+
 def _daemon_differences(out_a, out_b) -> dict:
     """What the two runs' daemons counted differently: where a divergence started."""
     diff = {}
