@@ -226,10 +226,15 @@ def test_stale_neighbour_plans_are_ignored_and_counted(rig):
     leader = FakeLeader(lead_bus)
     cfg = config(planner={"max_solve_s": 0.001}, safety={"neighbour_plan_max_age_s": 1.0})
     d = rig.daemon(2, cfg, veh, "stale")
-    old = Plan(1, 1, time.time() - 5.0, 6.0, np.full((4, 6), 0.5), np.zeros(4),
-               np.zeros((4, 4)))
-    lead_bus.publish_plan(old)
-    assert wait(lambda: (leader.twist() or True)
+    seq = iter(range(1, 10 ** 6))
+
+    def publish_old_plan():
+        # 5 s old (> neighbour_plan_max_age_s); published until counted, since a single
+        # message can go out before the daemon's subscriber is up on a loaded machine
+        lead_bus.publish_plan(Plan(1, next(seq), time.time() - 5.0, 6.0, np.full((4, 6), 0.5),
+                                   np.zeros(4), np.zeros((4, 4))))
+        return True
+    assert wait(lambda: (leader.twist() or True) and publish_old_plan()
                 and d.counters().get("plan.neighbour_stale", 0) >= 1, 20.0)
     # and malformed or foreign messages on the plan key are counted, never used
     sess = lead_bus.session
