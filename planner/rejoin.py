@@ -197,6 +197,45 @@ class WindowModel:
         return P
 
 
+def _usable_ranges(ranges, n_steps: int) -> list:
+    """The window's ranges a fix can use: on the grid 0..K, finite with a positive variance,
+    and with a finite anchor position (the leader, anchor 0, is the origin)."""
+    return [r for r in ranges
+            if 0 <= r.k <= n_steps and math.isfinite(r.range_m) and r.range_m >= 0
+            and math.isfinite(r.var_m2) and r.var_m2 > 0
+            and (r.anchor == 0 or (r.anchor_pos is not None
+                                   and np.all(np.isfinite(r.anchor_pos))))]
+
+
+def _range_rows(rs, n_state: int):
+    """Arrays of the ranges ``rs`` for the least squares, the anchors' error parameters after
+    ``n_state`` state parameters: (anchors, their columns, parameter count, grid indices,
+    ranges, weights 1/sigma, anchor positions, each range's anchor column or -1)."""
+    anchors = sorted({r.anchor for r in rs if r.anchor != 0})
+    col = {a: n_state + 3 * n for n, a in enumerate(anchors)}
+    a_pos = np.array([np.zeros(3) if r.anchor == 0 else np.asarray(r.anchor_pos, float)[:3]
+                      for r in rs])
+    return (anchors, col, n_state + 3 * len(anchors), np.array([r.k for r in rs]),
+            np.array([r.range_m for r in rs]),
+            1.0 / np.sqrt(np.array([r.var_m2 for r in rs])), a_pos,
+            np.array([col.get(r.anchor, -1) for r in rs]))
+
+
+def _anchor_chol(rs, anchor: int) -> np.ndarray:
+    """Cholesky factor of the prior of an anchor's position error: its mean broadcast
+    covariance over the window (eigenvalues floored at 1e-9 if it is not positive)."""
+    covs = [np.asarray(r.anchor_cov, float)[:3, :3] for r in rs
+            if r.anchor == anchor and r.anchor_cov is not None
+            and np.all(np.isfinite(r.anchor_cov))]
+    C = np.mean(covs, axis=0) if covs else np.eye(3) * 1e-6
+    C = 0.5 * (C + C.T) + np.eye(3) * 1e-9
+    try:
+        return np.linalg.cholesky(C)
+    except np.linalg.LinAlgError:
+        w_, v_ = np.linalg.eigh(C)
+        return np.linalg.cholesky((v_ * np.maximum(w_, 1e-9)) @ v_.T)
+
+
 def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: float = 0.0,
                     pos_prior_sigma_m: float = 14.0, max_nfev: int = 60,
                     n_samples: int = 2000, n_walkers: int = 48, n_steps: int = 120,
@@ -208,33 +247,12 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
     (default none).  Returns None if there is no usable range.
     """
     model = WindowModel(inputs, dt_s)
-    rs = [r for r in ranges
-          if 0 <= r.k <= model.K and math.isfinite(r.range_m) and r.range_m >= 0
-          and math.isfinite(r.var_m2) and r.var_m2 > 0
-          and (r.anchor == 0 or (r.anchor_pos is not None and np.all(np.isfinite(r.anchor_pos))))]
+    rs = _usable_ranges(ranges, model.K)
     if not rs:
         return None
-    anchors = sorted({r.anchor for r in rs if r.anchor != 0})
-    col = {a: 4 + 3 * n for n, a in enumerate(anchors)}
-    n_par = 4 + 3 * len(anchors)
-    k_idx = np.array([r.k for r in rs])
-    z = np.array([r.range_m for r in rs])
-    w = 1.0 / np.sqrt(np.array([r.var_m2 for r in rs]))
-    a_pos = np.array([np.zeros(3) if r.anchor == 0 else np.asarray(r.anchor_pos, float)[:3]
-                      for r in rs])
-    a_col = np.array([col.get(r.anchor, -1) for r in rs])
+    anchors, col, n_par, k_idx, z, w, a_pos, a_col = _range_rows(rs, 4)
     # the prior of each anchor's error: its mean broadcast covariance over the window
-    chol = {}
-    for a in anchors:
-        covs = [np.asarray(r.anchor_cov, float)[:3, :3] for r in rs
-                if r.anchor == a and r.anchor_cov is not None and np.all(np.isfinite(r.anchor_cov))]
-        C = np.mean(covs, axis=0) if covs else np.eye(3) * 1e-6
-        C = 0.5 * (C + C.T) + np.eye(3) * 1e-9
-        try:
-            chol[a] = np.linalg.cholesky(C)
-        except np.linalg.LinAlgError:
-            w_, v_ = np.linalg.eigh(C)
-            chol[a] = np.linalg.cholesky((v_ * np.maximum(w_, 1e-9)) @ v_.T)
+    chol = {a: _anchor_chol(rs, a) for a in anchors}
     linv = {a: np.linalg.inv(L) for a, L in chol.items()}   # 3 x 3: no LAPACK per call
     s_yaw = math.sqrt(YAW_UNINFORMED_VAR)
     s_pos = float(pos_prior_sigma_m)
@@ -467,30 +485,13 @@ def fix_yaw_from_probe(inputs, dt_s: float, ranges, p_prior, P_prior, *, Q_step=
     window's end.
     """
     model = WindowModel(inputs, dt_s)
-    rs = [r for r in ranges
-          if 0 <= r.k <= model.K and math.isfinite(r.range_m) and r.range_m >= 0
-          and math.isfinite(r.var_m2) and r.var_m2 > 0
-          and (r.anchor == 0 or (r.anchor_pos is not None and np.all(np.isfinite(r.anchor_pos))))]
+    rs = _usable_ranges(ranges, model.K)
     p_prior = np.asarray(p_prior, float)
     P_prior = 0.5 * (np.asarray(P_prior, float) + np.asarray(P_prior, float).T)
     if not rs or not np.all(np.isfinite(p_prior)) or not is_spd_3(P_prior):
         return None
-    anchors = sorted({r.anchor for r in rs if r.anchor != 0})
-    col = {a: 3 + 3 * n for n, a in enumerate(anchors)}
-    n_par = 3 + 3 * len(anchors)
-    k_idx = np.array([r.k for r in rs])
-    z = np.array([r.range_m for r in rs])
-    w = 1.0 / np.sqrt(np.array([r.var_m2 for r in rs]))
-    a_pos = np.array([np.zeros(3) if r.anchor == 0 else np.asarray(r.anchor_pos, float)[:3]
-                      for r in rs])
-    a_col = np.array([col.get(r.anchor, -1) for r in rs])
-    linv = {}
-    for a in anchors:
-        covs = [np.asarray(r.anchor_cov, float)[:3, :3] for r in rs
-                if r.anchor == a and r.anchor_cov is not None and np.all(np.isfinite(r.anchor_cov))]
-        C = np.mean(covs, axis=0) if covs else np.eye(3) * 1e-6
-        C = 0.5 * (C + C.T) + np.eye(3) * 1e-9
-        linv[a] = np.linalg.inv(np.linalg.cholesky(C))
+    anchors, col, n_par, k_idx, z, w, a_pos, a_col = _range_rows(rs, 3)
+    linv = {a: np.linalg.inv(_anchor_chol(rs, a)) for a in anchors}
     lp_inv = np.linalg.inv(np.linalg.cholesky(P_prior))
     n = len(rs)
     n_res = n + 3 * len(anchors) + 3
