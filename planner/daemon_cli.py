@@ -33,7 +33,7 @@ from planner.daemon import Daemon
 from planner.fault_injection import (FaultySolverWorker, SolverFaultSpec, ZenohFaultSpec,
                                      daemon_fault_spec, parse_daemon_fault, with_counters)
 from planner.peers import Kind, PeerBus, zenoh_config
-from planner.peers.faulty import FaultyPeerBus
+from planner.peers.faulty import FaultyPeerBus, ReceiveDropFilter
 from planner.peers.wire import Health
 from planner.ports import LockstepClock, VehicleTelemetry, WallClock
 
@@ -177,6 +177,10 @@ def cmd_run(args) -> int:
                 else LinkConfig.px4_sitl(vid - 1, target_system=args.sysid or vid))
     zcfg = _zenoh(args)
     bus = PeerBus(args.swarm, vid, leader_id=cfg.swarm.leader_id)
+    rx_faults = [f for f in args.test_fault or ()
+                 if isinstance(f, ZenohFaultSpec) and f.receive_side]
+    if rx_faults:      # test only: what this daemon receives from chosen senders is lost
+        ReceiveDropFilter(rx_faults, vid, bus.keys, bus.inbox.count, bus.limits).install(bus)
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -200,7 +204,8 @@ def cmd_run(args) -> int:
                                                              tick_driven=lockstep))
             adapter = FlightLinkAdapter(link, streamer, lockstep=lockstep, monitor=monitor)
             faults = list(args.test_fault or ())
-            zenoh_faults = [f for f in faults if isinstance(f, ZenohFaultSpec)]
+            zenoh_faults = [f for f in faults
+                            if isinstance(f, ZenohFaultSpec) and not f.receive_side]
             solver_faults = [f for f in faults if isinstance(f, SolverFaultSpec)]
             daemon_bus = FaultyPeerBus(bus, zenoh_faults, clock, vid) if zenoh_faults else bus
             daemon = Daemon(vid, cfg, link=adapter,
@@ -334,7 +339,8 @@ def register(subparsers) -> None:
     p.add_argument("--test-fault", type=_test_fault_arg, action="append", default=[],
                    metavar="SPEC",
                    help="TEST ONLY (cg-sim run --fault): misbehave on purpose; repeatable: "
-                        "zenoh-drop:share=P,keys=plan|state|twist|status[,at=T,for=D,seed=S] | "
+                        "zenoh-drop:share=P,keys=plan|state|twist|status[,from=I|J][,at=T,"
+                        "for=D,seed=S] (from=: what this daemon receives from I, J) | "
                         "zenoh-delay:delay=S[,share=P],keys=K[,...] | zenoh-reorder:share=P,"
                         "keys=K[,...] | solver-slow:delay=S[,at=T,for=D] | "
                         "solver-fail[:at=T,for=D] (planner.fault_injection)")

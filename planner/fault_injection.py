@@ -7,14 +7,19 @@ Daemon-side SPECs (times in the daemon's clock, which is mission time in lockste
 ``for`` omitted: to the end)::
 
     zenoh-drop:share=P,keys=K[|K...][,at=T,for=D][,seed=S]
+    zenoh-drop:share=P,keys=K[|K...],from=I[|I...][,at=T,for=D][,seed=S]
     zenoh-delay:delay=S[,share=P],keys=K[|K...][,at=T,for=D][,seed=S]
     zenoh-reorder:share=P,keys=K[|K...][,at=T,for=D][,seed=S]
     solver-slow:delay=S[,at=T,for=D]
     solver-fail[:at=T,for=D]
 
 K is one of ``plan``, ``state``, ``twist``, ``status``: what this daemon *publishes* is
-dropped, delayed or reordered (:class:`planner.peers.faulty.FaultyPeerBus`).  Solver faults
-act on the jobs whose start time t0 is in [T, T + D) (:class:`FaultySolverWorker`).
+dropped, delayed or reordered (:class:`planner.peers.faulty.FaultyPeerBus`).  With
+``from=I|...`` (``zenoh-drop`` only) the fault is on this daemon's *receive* path instead:
+what it receives on keys K from vehicles I is dropped before its receive filter sees it,
+while every other receiver gets it (:class:`planner.peers.faulty.ReceiveDropFilter`; the
+window [T, T + D) applies to the message's own time, a Plan's start or a t_s).  Solver
+faults act on the jobs whose start time t0 is in [T, T + D) (:class:`FaultySolverWorker`).
 """
 
 from __future__ import annotations
@@ -43,10 +48,17 @@ class ZenohFaultSpec:
     at_s: float = 0.0
     for_s: float = math.inf
     seed: int = 0
+    #: receive side (drop only): the senders whose messages this daemon loses; () = the
+    #: publish side (what this daemon puts is withheld from every receiver)
+    from_ids: tuple[int, ...] = ()
 
     @property
     def kind(self) -> str:
         return f"zenoh-{self.action}"
+
+    @property
+    def receive_side(self) -> bool:
+        return bool(self.from_ids)
 
     def active(self, t_s: float) -> bool:
         return self.at_s - 1e-9 <= t_s < self.at_s + self.for_s - 1e-9
@@ -68,9 +80,10 @@ class SolverFaultSpec:
 
 
 _DAEMON_KEYS = {
-    "zenoh-drop": ({"share", "keys"}, {"at", "for", "seed"}),
-    "zenoh-delay": ({"delay", "keys"}, {"share", "at", "for", "seed"}),
-    "zenoh-reorder": ({"share", "keys"}, {"at", "for", "seed"}),
+    "zenoh-drop": ({"share", "keys"}, {"at", "for", "seed", "from"}),
+    # from= on delay / reorder: refused by parse_from with the reason (drop only)
+    "zenoh-delay": ({"delay", "keys"}, {"share", "at", "for", "seed", "from"}),
+    "zenoh-reorder": ({"share", "keys"}, {"at", "for", "seed", "from"}),
     "solver-slow": ({"delay"}, {"at", "for"}),
     "solver-fail": (set(), {"at", "for"}),
 }
@@ -129,6 +142,23 @@ def parse_keys(text: str, value: str) -> tuple[str, ...]:
     return tuple(k for k in ZENOH_KEYS if k in keys)
 
 
+def parse_from(text: str, kind: str, value: str) -> tuple[int, ...]:
+    """``from=I|J...`` (the senders of a receive-side fault) -> sorted distinct ids >= 1."""
+    if kind != "zenoh-drop":
+        raise ValueError(f"{text!r}: from= (a fault on the receive side) is implemented for "
+                         f"zenoh-drop only, not {kind}")
+    try:
+        ids = tuple(int(v) for v in value.split("|"))
+    except ValueError:
+        raise ValueError(f"{text!r}: from must be vehicle ids joined by '|', got "
+                         f"{value!r}") from None
+    if any(not 1 <= v <= 0xFFFF for v in ids):
+        raise ValueError(f"{text!r}: from ids must be in [1, 65535], got {value!r}")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"{text!r}: an id is given twice in from={value}")
+    return tuple(sorted(ids))
+
+
 def window(text: str, kv: dict) -> tuple[float, float]:
     at = number(text, kv, "at") if "at" in kv else 0.0
     dur = number(text, kv, "for", lo_open=True) if "for" in kv else math.inf
@@ -148,8 +178,9 @@ def parse_daemon_fault(text: str) -> ZenohFaultSpec | SolverFaultSpec:
             raise ValueError(f"{text!r}: seed must be an integer, got {kv['seed']!r}") from None
         if seed < 0:
             raise ValueError(f"{text!r}: seed must be >= 0, got {seed}")
+        senders = parse_from(text, kind, kv["from"]) if "from" in kv else ()
         return ZenohFaultSpec(kind[6:], parse_keys(text, kv["keys"]), share, delay, at, dur,
-                              seed)
+                              seed, senders)
     delay = number(text, kv, "delay", lo_open=True) if kind == "solver-slow" else 0.0
     return SolverFaultSpec(kind[7:], delay, at, dur)
 
@@ -163,6 +194,8 @@ def daemon_fault_spec(f: ZenohFaultSpec | SolverFaultSpec) -> str:
         if f.action != "delay" or f.share != 1.0:
             parts.append(f"share={f.share:g}")
         parts.append(f"keys={'|'.join(f.keys)}")
+        if f.from_ids:
+            parts.append(f"from={'|'.join(map(str, f.from_ids))}")
     elif f.action == "slow":
         parts.append(f"delay={f.delay_s:g}")
     if f.at_s:

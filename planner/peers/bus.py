@@ -334,6 +334,17 @@ class PeerBus:
         self._subscribers: list = []
         self._token = None
         self._lock = threading.Lock()
+        self._rx_filter: Callable[[Kind, str, bytes, Callable], None] | None = None
+
+    def set_receive_filter(self, fn: Callable[[Kind, str, bytes, Callable], None]) -> None:
+        """Test only (``cg-planner run --test-fault zenoh-drop:...,from=I``,
+        :class:`planner.peers.faulty.ReceiveDropFilter`): every payload that arrives goes
+        to ``fn(kind, key, payload, offer)`` instead of straight to the Inbox; ``fn`` calls
+        ``offer(kind, key, payload)`` (:meth:`Inbox.offer`) for what it lets through, zero
+        or more times.  Call before :meth:`open`."""
+        if self._session is not None:
+            raise RuntimeError("set the receive filter before open()")
+        self._rx_filter = fn
 
     # ------------------------------------------------------------------ lifecycle
     def open(self, config: zenoh.Config | None = None) -> "PeerBus":
@@ -416,7 +427,15 @@ class PeerBus:
                 _log.exception("could not read a %s sample", kind.value)
                 self.inbox.count(f"{kind.value}.rejected.internal_error")
                 return
-            self.inbox.offer(kind, key, payload)
+            rx_filter = self._rx_filter
+            if rx_filter is None:
+                self.inbox.offer(kind, key, payload)
+                return
+            try:
+                rx_filter(kind, key, payload, self.inbox.offer)
+            except Exception:  # a bug in the test-only filter must not kill the Zenoh thread
+                _log.exception("receive filter failed on a %s sample", kind.value)
+                self.inbox.count("fault.rx.internal_error")
         return handler
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
