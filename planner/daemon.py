@@ -42,7 +42,8 @@ from planner.optimize import (LocalPlanner, NeighbourInfo, PlanResult, Role, cle
 from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, Status, TickAck,
                                 WireError, is_fresh)
 from planner.rejoin import WindowRange, fix_from_ranges, fix_yaw_from_probe
-from planner.ports import Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort, VehicleTelemetry
+from planner.ports import (AckedStep, Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort,
+                           VehicleTelemetry)
 from planner.safety import RangeGuard, RangeGuardMonitor
 from planner.spline import InputSpline
 
@@ -430,11 +431,21 @@ class Daemon:
         last: int | None = None
         sync = getattr(self.link, "sync", None)
         done = getattr(self.link, "tick_done", None)
+        sent: list[TickAck] = []
+
+        def repeat_ack() -> None:    # waited LOCKSTEP_RESYNC_S for a step: the ack may be lost
+            self._counters["lockstep.resync_waits"] += 1
+            if sent and self._publish(self.bus.publish_tick, sent[0]):
+                self._counters["lockstep.ack_repeated"] += 1
         try:
             while not stop.is_set():
-                c = clock.next_step(last, stop)
+                c = clock.next_step(last, stop, idle=repeat_ack)
                 if c is None:
                     break
+                if isinstance(c, AckedStep):
+                    self._counters["lockstep.step_from_ack"] += 1
+                    log.warning("lockstep: no Clock of step %d arrived; taken from vehicle "
+                                "%d's acknowledgement of it", c.step, c.acked_by)
                 if last is not None and c.step > last + 1:
                     self._counters["lockstep.steps_skipped"] += c.step - last - 1
                 self._sync_peers(c.step, stop)
@@ -453,9 +464,10 @@ class Daemon:
                         self.count("link.tick_errors")
                 self._counters["tick.count"] += 1
                 self.loop_cpu_s += time.thread_time() - cpu_begin
-                self._publish(self.bus.publish_tick, TickAck(
-                    self.vehicle_id, c.step, max(c.t_s, 0.0), self._fence_state_t,
-                    self._fence_twist_t, self._fence_plan_seq))
+                sent[:] = [TickAck(self.vehicle_id, c.step, max(c.t_s, 0.0),
+                                   self._fence_state_t, self._fence_twist_t,
+                                   self._fence_plan_seq)]
+                self._publish(self.bus.publish_tick, sent[0])
                 last = c.step
         finally:
             stop.set()

@@ -14,13 +14,22 @@ messages a simulator publishes (lockstep runs).  :class:`ManualClock` is set by 
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
 from typing import Callable, Iterable, Mapping, Protocol, runtime_checkable
 
-__all__ = ["Clock", "WallClock", "ManualClock", "BusClock", "LockstepClock", "VehicleTelemetry",
-           "VehicleLinkPort", "PeerBusPort", "RangeSourcePort"]
+__all__ = ["Clock", "WallClock", "ManualClock", "BusClock", "LockstepClock", "AckedStep",
+           "VehicleTelemetry", "VehicleLinkPort", "PeerBusPort", "RangeSourcePort",
+           "LOCKSTEP_RESYNC_S"]
+
+#: lockstep: wall time :meth:`LockstepClock.next_step` waits for a new Clock step before it
+#: also takes a step that a neighbour has acknowledged (a Clock lost across a Zenoh session
+#: re-establishment, e.g. after SIGCONT of a daemon frozen longer than the Zenoh lease), and
+#: between two calls of its ``idle`` callback (the daemon repeats its last TickAck then).
+#: Longer than a healthy tick waits for its slowest neighbour (docs/daemon.md, "Lockstep").
+LOCKSTEP_RESYNC_S = 5.0
 
 
 @runtime_checkable
@@ -126,21 +135,72 @@ class LockstepClock:
         with self._lock:
             self._t = max(self._t, float(t_s))
 
-    def next_step(self, after_step: int | None, stop: threading.Event):
+    def next_step(self, after_step: int | None, stop: threading.Event,
+                  idle: Callable[[], None] | None = None,
+                  resync_s: float | None = None):
         """Block until a Clock message with a step after ``after_step`` (any, if None) has
-        arrived; return it, or None once ``stop`` is set."""
-        def ready():
+        arrived; return it, or None once ``stop`` is set.
+
+        After ``resync_s`` (default :data:`LOCKSTEP_RESYNC_S`) of wall time without one, a neighbour's TickAck of a step after
+        ``after_step`` is taken as that step (an :class:`AckedStep`, the newest acknowledged:
+        a daemon acknowledges only a step whose Clock was published, and its ack carries
+        the Clock's ``t_s``), and ``idle()`` is called, then again every ``resync_s``.  A
+        Clock published while this daemon's Zenoh session was being re-established (a
+        freeze longer than the lease) never arrives: the simulator waits at its barrier for
+        this daemon's ack of it, the neighbours wait for the next Clock, and nothing else
+        is published (the 8-vehicle soak deadlock of docs/reliability.md)."""
+        if resync_s is None:
+            resync_s = LOCKSTEP_RESYNC_S
+        if not (math.isfinite(resync_s) and resync_s > 0):
+            raise ValueError(f"resync_s must be finite and > 0, got {resync_s!r}")
+        latest_ticks = getattr(self._bus, "latest_ticks", None)
+        found: list = []
+
+        def newer(step) -> bool:
+            return after_step is None or step > after_step
+
+        def ready_clock() -> bool:
             c = self._bus.latest_clock()
-            return stop.is_set() or (c is not None and (after_step is None or c.step > after_step))
+            if stop.is_set() or (c is not None and newer(c.step)):
+                found[:] = [c]
+                return True
+            return False
+
+        def ready_any() -> bool:
+            if ready_clock():
+                return True
+            acks = latest_ticks() if callable(latest_ticks) else {}
+            best = max((a for a in acks.values() if newer(a.step)), key=lambda a: a.step,
+                       default=None)
+            if best is not None:
+                found[:] = [AckedStep(float(best.t_s), int(best.step), int(best.vehicle_id))]
+                return True
+            return False
+        t_resync = time.monotonic() + resync_s
+        ready = ready_clock
         while not self._bus.wait_until(ready, 0.1):
-            pass
-        return None if stop.is_set() else self._bus.latest_clock()
+            if time.monotonic() >= t_resync:
+                ready = ready_any
+                t_resync = time.monotonic() + resync_s
+                if idle is not None:
+                    idle()
+        return None if stop.is_set() else found[0]
 
     def sleep_until(self, t_s: float, stop: threading.Event) -> bool:
         """Wait until the committed time reaches ``t_s`` (the owner commits)."""
         while not stop.is_set() and self.now_s() < t_s:
             stop.wait(0.01)
         return stop.is_set()
+
+
+@dataclass(frozen=True)
+class AckedStep:
+    """A lockstep step known from a neighbour's TickAck rather than from its Clock message
+    (:meth:`LockstepClock.next_step`): the same ``t_s`` and ``step`` as the Clock."""
+
+    t_s: float
+    step: int
+    acked_by: int
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import planner.daemon as daemon_mod
+import planner.ports as ports_mod
 from flight.link import LinkConfig, SetpointStreamer, StreamerConfig, VehicleLink
 from planner.daemon import Daemon
 from planner.daemon_cli import FlightLinkAdapter
@@ -177,6 +178,56 @@ def test_a_late_daemon_does_not_wait_for_messages_published_before_it_subscribed
                               np.zeros((4, 4)), 3))
     assert ls.acked(k, WAIT_S)
     assert ls.d.counters().get("lockstep.peer_timeout", 0) == 0
+
+
+#: the resync period the next two tests run with (planner.ports.LOCKSTEP_RESYNC_S is 5 s)
+RESYNC_S = 1.0
+
+
+def test_a_clock_step_that_never_arrived_is_taken_from_a_neighbours_acknowledgement(
+        rig, monkeypatch):
+    """The 8-vehicle freeze deadlock (docs/reliability.md): a daemon frozen longer than the
+    Zenoh lease loses its session; the Clock published right after SIGCONT goes out before
+    the session is back and never arrives.  The simulator waits for the daemon's ack of
+    that step, the neighbours (which have acknowledged it) for the next Clock: nothing
+    else is published.  Here that Clock is simply not published to the daemon; the
+    neighbour's acknowledgement of the step names it (step, t)."""
+    monkeypatch.setattr(ports_mod, "LOCKSTEP_RESYNC_S", RESYNC_S)
+    ls = Lockstep(rig, "lsfault5")
+    for k in range(3):
+        ls.step(k)
+    ls.ack(3)                      # the neighbour had Clock 3; this daemon never gets it
+    ls.pub.step += 1               # (the simulator's step counter is past it)
+    assert not ls.acked(3, 0.5 * RESYNC_S)      # no new Clock yet: it waits
+    # well within two resync periods (a tick here takes ~10-50 ms, a few hundred under load)
+    assert ls.acked(3, 2 * RESYNC_S + WAIT_S), ls.d.counters()
+    ack = ls.sim.latest_ticks()[2]
+    assert (ack.step, ack.t_s) == (3, 3 * TS + 1e-6)          # the neighbour's ack's t
+    c = ls.d.counters()
+    assert c.get("lockstep.step_from_ack", 0) == 1 and c.get("tick.errors", 0) == 0, c
+    # the Clock of the next step arrives again: ticked from it, as before
+    ls.step(4)
+    assert ls.d.counters().get("lockstep.step_from_ack", 0) == 1
+
+
+def test_a_daemon_waiting_for_the_next_step_repeats_its_last_acknowledgement(rig, monkeypatch):
+    """The other half of the deadlock: the thawed daemon's own ack of the step may be the
+    message lost across the session re-establishment.  A daemon that has waited
+    LOCKSTEP_RESYNC_S for the next step publishes its last ack again; a simulator (here a
+    bus opened after the ack went out, which never received it) counts it then."""
+    monkeypatch.setattr(ports_mod, "LOCKSTEP_RESYNC_S", RESYNC_S)
+    ls = Lockstep(rig, "lsfault6")
+    for k in range(3):
+        ls.step(k)
+    late = rig.bus("lsfault6", None)
+    barrier = TickBarrier((2,))
+    late.on_message(barrier.on_message, kinds=TickBarrier.kinds)
+    assert wait(lambda: 2 in late.alive())
+    assert barrier.wait_all(2, 2 * RESYNC_S + WAIT_S), ls.d.counters()
+    c = ls.d.counters()
+    assert c.get("lockstep.ack_repeated", 0) >= 1, c
+    assert late.latest_ticks()[2].step == 2          # the same ack: nothing was ticked
+    assert c["tick.count"] == 3, c
 
 
 if __name__ == "__main__":   # pragma: no cover
