@@ -69,8 +69,9 @@ class FlightLinkAdapter:
         self._last_tick_s: float | None = None
 
     def counters(self) -> dict[str, int]:
-        """The MAVLink receive path's counters (flight.link.VehicleLink.counters)."""
-        return self.link.counters()
+        """The MAVLink receive path's counters (flight.link.VehicleLink.counters), and the
+        velocity setpoints the stream handed to the socket (``mavlink.setpoints_sent``)."""
+        return {**self.link.counters(), "mavlink.setpoints_sent": self.streamer.sent_count}
 
     def telemetry(self) -> VehicleTelemetry:
         snap = self.link.telemetry()

@@ -22,6 +22,11 @@ SPEC grammar, one fault per ``--fault`` (repeatable)::
                                          ... puts them S simulated seconds late (default P 1)
     zenoh-reorder:share=P,keys=K[,vehicle=V][,at=T,for=D]
                                          ... puts them right after the next one on the key
+    zenoh-drop:share=P,keys=K[|K..],vehicle=V,from=I[|J..][,at=T,for=D]
+                                         per link, on the receive side: daemon V loses a
+                                         share P of what it receives on keys K from
+                                         vehicles I, J (every other receiver gets it); the
+                                         window applies to the message's own time
     solver-slow:vehicle=V,delay=S[,at=T,for=D]
                                          the result of a solve daemon V starts in [T, T + D)
                                          reaches it S simulated seconds after the start
@@ -44,7 +49,7 @@ import math
 from dataclasses import dataclass
 
 from planner.fault_injection import (SolverFaultSpec, ZenohFaultSpec, number as _number,
-                                     parse_keys, split_spec)
+                                     parse_from, parse_keys, split_spec)
 
 __all__ = ["KillFault", "RestartFault", "FreezeFault", "MavlinkLossFault", "RangeDropoutFault",
            "RangeOutlierFault", "ZenohFault", "SolverFault", "ClockJumpFault", "Fault",
@@ -130,7 +135,9 @@ class RangeOutlierFault(_RangeInterval):
 @dataclass(frozen=True)
 class ZenohFault(_Interval):
     """What daemon ``vehicle`` (None: every daemon) publishes on ``keys`` in the window is
-    dropped / delayed / reordered (in its publish path: planner.peers.faulty)."""
+    dropped / delayed / reordered (in its publish path: planner.peers.faulty).  With
+    ``from_ids`` (drop only): what daemon ``vehicle`` receives on ``keys`` from those
+    vehicles is dropped on its receive path (planner.peers.faulty.ReceiveDropFilter)."""
     action: str                      # drop | delay | reorder
     keys: tuple[str, ...]
     share: float
@@ -138,10 +145,15 @@ class ZenohFault(_Interval):
     vehicle: int | None = None
     at_s: float = 0.0
     for_s: float = math.inf
+    from_ids: tuple[int, ...] = ()   # receive side: the senders (vehicle is the receiver)
 
     @property
     def kind(self) -> str:
         return f"zenoh-{self.action}"
+
+    @property
+    def receive_side(self) -> bool:
+        return bool(self.from_ids)
 
 
 @dataclass(frozen=True)
@@ -183,9 +195,10 @@ _KEYS = {
     "mavlink-loss": ({"vehicle", "at", "for"}, set()),
     "range-dropout": ({"at", "for"}, {"pair"}),
     "range-outlier": ({"share", "bias"}, {"at", "for", "pair"}),
-    "zenoh-drop": ({"share", "keys"}, {"vehicle", "at", "for"}),
-    "zenoh-delay": ({"delay", "keys"}, {"share", "vehicle", "at", "for"}),
-    "zenoh-reorder": ({"share", "keys"}, {"vehicle", "at", "for"}),
+    "zenoh-drop": ({"share", "keys"}, {"vehicle", "at", "for", "from"}),
+    # from= on delay / reorder: refused by parse_from with the reason (drop only)
+    "zenoh-delay": ({"delay", "keys"}, {"share", "vehicle", "at", "for", "from"}),
+    "zenoh-reorder": ({"share", "keys"}, {"vehicle", "at", "for", "from"}),
     "solver-slow": ({"vehicle", "delay"}, {"at", "for"}),
     "solver-fail": ({"vehicle"}, {"at", "for"}),
     "clock-jump": ({"at", "by"}, set()),
@@ -243,8 +256,15 @@ def parse_fault(text: str) -> Fault:
     if kind.startswith("zenoh-"):
         share = _number(text, kv, "share", hi=1.0) if "share" in kv else 1.0
         delay = number("delay", lo_open=True) if kind == "zenoh-delay" else 0.0
-        return ZenohFault(kind[6:], parse_keys(text, kv["keys"]), share, delay,
-                          vehicle() if "vehicle" in kv else None, at, dur)
+        senders = parse_from(text, kind, kv["from"]) if "from" in kv else ()
+        receiver = vehicle() if "vehicle" in kv else None
+        if senders and receiver is None:
+            raise ValueError(f"{text!r}: from= needs vehicle=, the receiving daemon")
+        if receiver in senders:
+            raise ValueError(f"{text!r}: vehicle {receiver} receives nothing from itself: "
+                             f"from= must name other vehicles")
+        return ZenohFault(kind[6:], parse_keys(text, kv["keys"]), share, delay, receiver, at,
+                          dur, senders)
     if kind.startswith("solver-"):
         delay = number("delay", lo_open=True) if kind == "solver-slow" else 0.0
         return SolverFault(kind[7:], vehicle(), delay, at, dur)
@@ -290,7 +310,7 @@ def check_faults(faults, n_robots: int, duration_s: float, realtime: bool = Fals
         if isinstance(f, ClockJumpFault):
             ids = []
         elif hasattr(f, "vehicle"):
-            ids = [] if f.vehicle is None else [f.vehicle]
+            ids = ([] if f.vehicle is None else [f.vehicle]) + list(getattr(f, "from_ids", ()))
         else:
             ids = list(f.pair or ())
         for v in ids:
@@ -314,11 +334,22 @@ def check_faults(faults, n_robots: int, duration_s: float, realtime: bool = Fals
         if isinstance(f, ZenohFault):
             for g in zenoh:
                 same_daemon = f.vehicle is None or g.vehicle is None or f.vehicle == g.vehicle
-                if (same_daemon and set(f.keys) & set(g.keys) and f.at_s < g.end_s
-                        and g.at_s < f.end_s):
+                # publish side and receive side are different paths; two receive-side
+                # faults overlap only for a sender they share
+                same_path = f.receive_side == g.receive_side and (
+                    not f.receive_side or set(f.from_ids) & set(g.from_ids))
+                if (same_daemon and same_path and set(f.keys) & set(g.keys)
+                        and f.at_s < g.end_s and g.at_s < f.end_s):
                     raise ValueError(f"faults {fault_spec(g)} and {fault_spec(f)} overlap on "
                                      f"the same daemon's {'|'.join(sorted(set(f.keys) & set(g.keys)))}")
             zenoh.append(f)
+    restarted = {f.vehicle for f in faults if isinstance(f, RestartFault)}
+    for f in faults:
+        if isinstance(f, ZenohFault) and f.receive_side and f.vehicle in restarted:
+            # a restarted daemon's first acknowledgements from a neighbour may name
+            # messages published before it subscribed: the receive filter would hold them
+            raise ValueError(f"fault {fault_spec(f)}: a receive-side Zenoh fault on a "
+                             f"restarted daemon ({f.vehicle}) is not supported")
     for f in sorted((f for f in faults if isinstance(f, ClockJumpFault)), key=lambda f: f.at_s):
         jump += f.by_s
         if f.at_s + jump < 0:
@@ -354,5 +385,5 @@ def daemon_spec(f, seed: int = 0) -> str:
     from planner.fault_injection import daemon_fault_spec
     if isinstance(f, ZenohFault):
         return daemon_fault_spec(ZenohFaultSpec(f.action, f.keys, f.share, f.delay_s, f.at_s,
-                                                f.for_s, seed))
+                                                f.for_s, seed, f.from_ids))
     return daemon_fault_spec(SolverFaultSpec(f.action, f.delay_s, f.at_s, f.for_s))

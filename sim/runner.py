@@ -175,7 +175,10 @@ class MavlinkTap:
     The autopilot sees one partner (``ap_sock``); each client sends to its own port of the
     tap, and gets every autopilot packet while it is enabled.  Every packet crossing is
     written to the .tlog (time stamps: ``epoch0 + sim time``); the daemon's velocity
-    setpoints are decoded on the way (``setpoints``: sim time, vx, vy, vz FLU, yaw rate).
+    setpoints are decoded on the way (``setpoints``: sim time, vx, vy, vz FLU, yaw rate, of
+    every one forwarded to the autopilot), and what became of each is counted
+    (``setpoint_counts``: read from the daemon, forwarded, dropped while the daemon's side
+    was closed, dropped by a ``mavlink-loss`` fault, failed to send).
     Polled by the simulation loop, so forwarding happens in simulation order.
 
     Every hop is counted, so that a poll can wait for what was sent and has not arrived
@@ -210,6 +213,9 @@ class MavlinkTap:
         self._marker_mav = mavlink2.MAVLink(None, srcSystem=LOCKSTEP_MARKER_SYSTEM_ID,
                                             srcComponent=LOCKSTEP_MARKER_COMPONENT_ID)
         self.setpoints: list[tuple[float, float, float, float, float]] = []
+        self.setpoint_counts = {"read": 0, "forwarded": 0, "dropped_closed": 0,
+                                "dropped_link_lost": 0, "send_failed": 0,
+                                "undecodable_datagrams": 0}
         self.packets = {"to_vehicle": 0, "from_vehicle": 0, "dropped": 0}
         self.n_from = {c: 0 for c in self.CLIENTS}
         self.n_to_ap = 0
@@ -249,27 +255,33 @@ class MavlinkTap:
                 # packets reach it from the first step after opening (not from its next
                 # heartbeat, a wall-time event: a lockstep run would depend on it)
                 self.peer[c] = addr
+                sps = []
                 if c == "daemon":
                     mark = parse_lockstep_marker(data)
                     if mark is not None:
                         if self.daemon_marker is None or mark[0] > self.daemon_marker[0]:
                             self.daemon_marker = mark
                         continue
+                    sps = self._setpoints_in(data, sim_time_s)
+                    self.setpoint_counts["read"] += len(sps)
                 if not self.enabled[c]:
                     self.packets["dropped"] += 1
+                    self.setpoint_counts["dropped_closed"] += len(sps)
                     continue
                 if c == "daemon" and self.link_lost:
                     self.fault_dropped["from_daemon"] += 1
+                    self.setpoint_counts["dropped_link_lost"] += len(sps)
                     continue
                 try:
                     self.ap_sock.sendto(data, self.ap_address)
                 except OSError:
+                    self.setpoint_counts["send_failed"] += len(sps)
                     continue
                 self.n_to_ap += 1
                 self.packets["to_vehicle"] += 1
                 self.tlog.write(data, stamp)
-                if c == "daemon":
-                    self._decode_setpoints(data, sim_time_s)
+                self.setpoints.extend(sps)
+                self.setpoint_counts["forwarded"] += len(sps)
 
     def _wait(self, socks, done) -> bool:
         """Wait (select) until ``done()``; False after WAIT_S (counted in late_waits)."""
@@ -348,16 +360,21 @@ class MavlinkTap:
             return m is not None and m[0] >= step and self.n_from["daemon"] >= m[1] + 1
         return self._wait([self.socks["daemon"]], done)
 
-    def _decode_setpoints(self, data: bytes, t: float) -> None:
+    def _setpoints_in(self, data: bytes, t: float) -> list[tuple]:
+        """The body-frame velocity setpoints in one datagram of the daemon's, as recorded
+        (t, vx, vy, vz FLU, yaw rate FLU)."""
         try:
             msgs = self._parser.parse_buffer(data) or []
         except Exception:   # noqa: BLE001 - recording must never break forwarding
-            return
+            self.setpoint_counts["undecodable_datagrams"] += 1
+            return []
+        out = []
         for m in msgs:
             if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and m.coordinate_frame == 8:
                 v = frames.frd_to_flu([m.vx, m.vy, m.vz])
                 w = float(frames.yaw_rate_frd_to_flu(m.yaw_rate))
-                self.setpoints.append((t, float(v[0]), float(v[1]), float(v[2]), w))
+                out.append((t, float(v[0]), float(v[1]), float(v[2]), w))
+        return out
 
     def close(self) -> None:
         for s in self.socks.values():
@@ -466,6 +483,11 @@ class SitlRun:
         self._jump_ranges0: dict[int, int] = {}
         self.ap_modes: dict[int, list] = {v: [] for v in self.ids}
         self.daemon_status: dict[int, list] = {v: [] for v in self.ids}
+        # every Status the observer accepts, one JSON line each (statuses.jsonl: written as
+        # they come, not kept in memory), and how many per vehicle
+        self._status_file = None
+        self.status_recorded: dict[int, int] = {}
+        self.vehicle_setpoints: dict[int, dict] = {}   # autopilots' counts after landing
 
     # -------------------------------------------------------------- messages
     def _on_message(self, msg) -> None:
@@ -479,6 +501,14 @@ class SitlRun:
                                    "duration_s": msg.duration_s, "degree": msg.degree,
                                    "control_points": np.asarray(msg.control_points).tolist()})
             elif isinstance(msg, Status):
+                if self._status_file is not None:
+                    self._status_file.write(json.dumps({
+                        "vehicle_id": msg.vehicle_id, "t_s": msg.t_s, "mode": msg.mode.value,
+                        "health": int(msg.health), "neighbour_ids": list(msg.neighbour_ids),
+                        "last_solve_duration_s": msg.last_solve_duration_s,
+                        "counters": dict(msg.counters)}) + "\n")
+                    self.status_recorded[msg.vehicle_id] = \
+                        self.status_recorded.get(msg.vehicle_id, 0) + 1
                 if self.t_handover is not None and msg.vehicle_id in self.daemon_status:
                     log_v = self.daemon_status[msg.vehicle_id]
                     entry = [round(msg.t_s - self.offset_s - self.t_handover, 6),
@@ -682,6 +712,7 @@ class SitlRun:
         self.bus = PeerBus(self.swarm, None, leader_id=1,
                            kinds=[Kind.STATE, Kind.PLAN, Kind.STATUS, Kind.TWIST, Kind.TICK])
         self.barrier = TickBarrier(self.ids)
+        self._status_file = open(self.out / "statuses.jsonl", "w")
         self.bus.on_message(self._on_message, kinds=[Kind.STATE, Kind.PLAN, Kind.STATUS])
         self.bus.on_message(self.barrier.on_message, kinds=TickBarrier.kinds)
         self.bus.open(zenoh_config(listen=[hub]))
@@ -1043,9 +1074,29 @@ class SitlRun:
                 log.warning("daemon %d ignored SIGINT for 15 s: killed", d.vehicle_id)
                 _kill_group(d.proc)
         self.exit_codes = {d.vehicle_id: d.proc.returncode for d in self.daemons}
+        self._forward_last_datagrams()
         for tap in self.taps:
             tap.enabled["daemon"] = False
             tap.enabled["gcs"] = True
+
+    def _forward_last_datagrams(self) -> None:
+        """What each daemon sent before it exited (its shutdown's zero setpoint) goes to its
+        vehicle now, as it would on hardware: read up to the number of datagrams the daemon
+        counted as sent (``mavlink.sent`` in its ``--stats-out``; a killed daemon wrote
+        none).  Before this, the taps closed first and the last zero setpoint never reached
+        the vehicle (it flew the mission's last command until the ground station's LAND)."""
+        t = self.fleet.world.time_s
+        for d in self.daemons:
+            try:
+                sent = json.loads(d.stats_path.read_text())["counters"].get("mavlink.sent", 0)
+            except (OSError, ValueError, KeyError):
+                continue
+            tap = self.taps[d.vehicle_id - 1]
+
+            def read_all(tap=tap, sent=sent) -> bool:
+                tap._read_clients(t)
+                return tap.n_from["daemon"] >= sent
+            tap._wait([tap.socks["daemon"]], read_all)
 
     def _land(self) -> None:
         self.phase = "landing"
@@ -1055,6 +1106,11 @@ class SitlRun:
         self._step_until(lambda: all(not ap.armed for ap in aps), 60.0, pacer, "landing",
                          self._gcs_script("land"))
         self._close_gcs()
+        self.vehicle_setpoints = {
+            k + 1: {"received": ap.stats.setpoints_accepted + ap.stats.setpoints_rejected,
+                    "accepted": ap.stats.setpoints_accepted,
+                    "datagrams_received": ap.stats.packets_received}
+            for k, ap in enumerate(aps)}
 
     def _shutdown(self) -> None:
         self._close_gcs()
@@ -1076,6 +1132,10 @@ class SitlRun:
             tap.close()
         if self.bus is not None:
             self.bus.close()
+        if self._status_file is not None:
+            with self._lock:
+                self._status_file.close()
+                self._status_file = None
         if self.fleet is not None:
             self.fleet.close()
 
@@ -1164,6 +1224,7 @@ class SitlRun:
             "wall_s": wall_s, "sim_s": float(tt[-1]), "t_handover_s": float(th),
             "mission_sim_s": cfg.duration_s,
             "faults": self._fault_record() if cfg.faults else None,
+            "records": self._records_account(),
         }
         summary = summarize([record], [cfg.metric])
         table = markdown_table(summary, cfg.n_robots)
@@ -1171,6 +1232,46 @@ class SitlRun:
                                  tt, tq, th))
         return RunResult(record, summary, table, tuple(files), init_rmse, record["rmse"],
                          wall_s, float(tt[-1]))
+
+    def _records_account(self) -> dict:
+        """How the records' setpoints and Status messages add up (records.json; F11 of
+        docs/reliability.md), per vehicle:
+
+        * ``setpoints``: ``sent`` by the daemon (``mavlink.setpoints_sent`` of its
+          ``--stats-out``; None if it wrote none, e.g. killed), what its tap ``read``,
+          ``forwarded`` to the autopilot, dropped while the daemon's side was closed
+          (``dropped_closed``), by a ``mavlink-loss`` fault (``dropped_link_lost``), failed
+          to send; ``recorded`` in recording.npz; what the autopilot ``received`` (and
+          accepted) after landing; how many of the datagrams the tap sent it never read
+          (UDP on loopback: 0 unless the kernel dropped one);
+        * ``status``: ``published`` by the daemon (``status.published``; None as above) and
+          ``recorded`` in statuses.jsonl.
+        """
+        sent, published = {}, {}
+        for d in self.daemons:
+            try:
+                c = json.loads(d.stats_path.read_text())["counters"]
+            except (OSError, ValueError, KeyError):
+                continue
+            sent[d.vehicle_id] = c.get("mavlink.setpoints_sent", 0)
+            published[d.vehicle_id] = c.get("status.published", 0)
+        setpoints = {}
+        for tap in self.taps:
+            v = tap.vehicle_id
+            ap = self.vehicle_setpoints.get(v, {})
+            setpoints[v] = {"sent": sent.get(v), **tap.setpoint_counts,
+                            "recorded": len(tap.setpoints),
+                            "vehicle_received": ap.get("received"),
+                            "vehicle_accepted": ap.get("accepted"),
+                            # the ground station's share of these counts follows wall time
+                            # (its heartbeats): only their difference is the run's
+                            "datagrams_lost_to_vehicle": None if not ap else
+                            tap.n_to_ap - ap["datagrams_received"]}
+        with self._lock:
+            recorded = dict(self.status_recorded)
+        status = {v: {"published": published.get(v), "recorded": recorded.get(v, 0)}
+                  for v in self.ids}
+        return {"setpoints": setpoints, "status": status}
 
     def _write(self, record, summary, t_rel, lmax, rmse, est_xy, tt, tq, th):
         import matplotlib
@@ -1222,6 +1323,8 @@ class SitlRun:
         if record.get("faults") is not None:
             (out / "faults.json").write_text(json.dumps(_jsonable(record["faults"]), indent=1))
             files.append(str(out / "faults.json"))
+        (out / "records.json").write_text(json.dumps(_jsonable(record["records"]), indent=1))
+        files += [str(out / "records.json"), str(out / "statuses.jsonl")]
         files += [str(t.tlog.path) for t in self.taps]
         return files
 
@@ -1289,6 +1392,7 @@ def register(subparsers) -> None:
                         "mavlink-loss:vehicle=V,at=T,for=D | range-dropout:at=T,for=D[,pair=I-J] "
                         "| range-outlier:share=P,bias=B[,at=T,for=D][,pair=I-J] | "
                         "zenoh-drop:share=P,keys=plan|state|twist|status[,vehicle=V,at=T,for=D] "
+                        "(per link, on V's receive side: add from=I[|J]) "
                         "| zenoh-delay:delay=S[,share=P],keys=K[,...] | zenoh-reorder:share=P,"
                         "keys=K[,...] | solver-slow:vehicle=V,delay=S[,at=T,for=D] | "
                         "solver-fail:vehicle=V[,at=T,for=D] | clock-jump:at=T,by=S "

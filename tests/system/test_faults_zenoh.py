@@ -10,7 +10,13 @@ One 8 s lockstep run with three faults at once (~30 s of wall time on the 2-core
 * ``zenoh-delay:delay=3.5,keys=plan,vehicle=3,at=2``: vehicle 3's plans from 2 s on go out
   3.5 s late, beyond ``safety.neighbour_plan_max_age_s`` (3 s);
 * ``zenoh-reorder:share=0.3,keys=state,vehicle=3``: 30 % of vehicle 3's states go out
-  right after the next one.
+  right after the next one;
+* ``zenoh-drop:share=0.4,keys=twist|plan,vehicle=3,from=1``: per link, on the receive side:
+  vehicle 3 loses 40 % of the leader's twists and plans; vehicle 2 and the observer get
+  them all.
+
+The same run checks the run's records (F11): States, Plans, the setpoints each daemon
+sent its vehicle and the Status messages, against what was published, received and lost.
 
 The bounds come from the configuration (tests/system/test_faults.py) and the fault plan.
 """
@@ -24,16 +30,18 @@ import numpy as np
 import pytest
 
 from planner.config import SafetySection
-from sim.faults import parse_fault
+from sim.faults import check_faults, daemon_spec, fault_spec, parse_fault
 from sim.runner import RunConfig, SitlRun
 
 TS = RunConfig().clock_period_s
 PLAN_MAX_AGE_S = SafetySection().neighbour_plan_max_age_s
 MAX_AGE_S = RunConfig().plan_max_age_s          # own plan: expired when older
 DELAY_S, DELAY_AT_S = 3.5, 2.0
+RX_SHARE = 0.4
 SPECS = ("zenoh-drop:share=0.3,keys=plan|state,vehicle=2",
          f"zenoh-delay:delay={DELAY_S:g},keys=plan,vehicle=3,at={DELAY_AT_S:g}",
-         "zenoh-reorder:share=0.3,keys=state,vehicle=3")
+         "zenoh-reorder:share=0.3,keys=state,vehicle=3",
+         f"zenoh-drop:share={RX_SHARE:g},keys=twist|plan,vehicle=3,from=1")
 DURATION_S = 8.0
 
 
@@ -181,3 +189,104 @@ def test_the_run_records_lose_nothing_that_was_received_under_faults(zenoh_run):
     # the reordered states, refused as replays
     assert observed.get("state.rejected.stale_replayed", 0) > 0, observed
     assert res.record["n_states"] == n_states and res.record["n_plans"] == len(plans)
+    # setpoints: every one a daemon sent reached its vehicle and is recorded (no MAVLink
+    # fault in this run; Zenoh faults do not touch the flight link); Status: every one
+    # published is recorded (statuses.jsonl), none of them refused
+    out = res.files[0].rsplit("/", 1)[0]
+    acc = json.loads(open(f"{out}/records.json").read())
+    rec = np.load(recording)
+    lines = [json.loads(x) for x in open(f"{out}/statuses.jsonl")]
+    for vid in ("1", "2", "3"):
+        sp = acc["setpoints"][vid]
+        assert sp["sent"] == sp["read"] == sp["forwarded"] == sp["recorded"] == \
+            sp["vehicle_received"] == sp["vehicle_accepted"] == \
+            rec[f"setpoints_{vid}"].shape[0] > 100, sp
+        assert sp["datagrams_lost_to_vehicle"] == 0, sp
+        st = acc["status"][vid]
+        assert st["published"] == st["recorded"] == \
+            sum(1 for x in lines if x["vehicle_id"] == int(vid)) > 10, st
+    assert observed["status.received"] == observed["status.accepted"] == len(lines)
+
+
+def test_a_receive_side_drop_loses_only_the_chosen_link(zenoh_run):
+    """Vehicle 3 lost 40 % of the leader's twists and plans on its receive path; vehicle 2
+    and the observer got every one, and vehicle 3 got every plan of vehicle 2.  Vehicle 3
+    never waited for a message it had dropped (its neighbours' acks were rewritten)."""
+    res, faults, plans = zenoh_run
+    c3 = faults["daemons"]["3"]["counters"]
+    c2 = faults["daemons"]["2"]["counters"]
+    observed = faults["observer_counters"]
+    n = d = 0
+    for kind in ("twist", "plan"):
+        pub = _c(faults, 1, f"{kind}.published")
+        elig = c3.get(f"fault.rx.{kind}.eligible.1", 0)
+        drop = c3.get(f"fault.rx.{kind}.dropped.1", 0)
+        assert drop == c3.get(f"{kind}.dropped_on_receive", 0)
+        n, d = n + elig, d + drop
+        # nothing the observer got from the leader was lost on its way (the observer's
+        # session is not the faulty one)
+        if kind == "twist":
+            assert observed["twist.accepted"] == observed["twist.received"] == pub > 100
+            # every twist that reached 3 was eligible (the leader's only, the whole run);
+            # the one of the last tick (step 159: nobody waits for its ack) races the
+            # daemons' SIGINT, at 3 as at 2: one may be missing at each
+            assert c3["twist.received"] + drop == elig
+            assert pub - 1 <= elig <= pub and pub - 1 <= c2["twist.received"] <= pub
+        else:
+            # plans end 2 s before the mission (fixed tf): no race; vehicle 2 got every
+            # plan of 1 and 3, vehicle 3 every plan of 2 and those of 1 not dropped
+            assert elig == pub == sum(1 for p in plans if p["vehicle_id"] == 1)
+            assert c2["plan.received"] == pub + _c(faults, 3, "plan.published")
+            assert c3["plan.received"] == pub - drop + _c(faults, 2, "plan.published")
+    # one draw per eligible message: Binomial(n, 0.4), within 3 standard deviations
+    assert abs(d - RX_SHARE * n) <= 3 * math.sqrt(n * RX_SHARE * (1 - RX_SHARE)), (d, n)
+    assert d > 0
+    # only 3 has the filter: no one else counts a receive-side fault
+    for vid in (1, 2):
+        c = faults["daemons"][str(vid)]["counters"]
+        assert not [k for k in c if k.startswith("fault.rx.") or "dropped_on_receive" in k]
+    # the leader's acks that named a dropped twist or plan were rewritten at 3, so 3's
+    # lockstep never waited for one (no peer time-out: the first test), and what 3 refused
+    # is what it received minus what it accepted, as always
+    assert c3.get("fault.rx.tick.rewritten", 0) > 0
+    assert _c(faults, 3, "lockstep.peer_timeout") == 0
+    for kind in ("twist", "plan"):
+        refused = sum(v for k, v in c3.items() if k.startswith(f"{kind}.rejected."))
+        assert c3[f"{kind}.received"] == c3[f"{kind}.accepted"] + refused
+    # the run's fault record lists what the receiving daemon counted for this fault
+    entry = next(f for f in faults["faults"] if f["spec"].endswith("from=1,vehicle=3"))
+    assert set(entry["daemons"]) == {"3"}
+    assert entry["daemons"]["3"]["fault.rx.plan.eligible.1"] == _c(faults, 1, "plan.published")
+
+
+@pytest.mark.parametrize("spec, message", [
+    ("zenoh-drop:share=0.4,keys=plan,from=1", "from= needs vehicle=, the receiving daemon"),
+    ("zenoh-drop:share=0.4,keys=plan,vehicle=2,from=2", "receives nothing from itself"),
+    ("zenoh-delay:delay=1,keys=plan,vehicle=2,from=1", "implemented for zenoh-drop only"),
+    ("zenoh-drop:share=0.4,keys=plan,vehicle=2,from=1|x", "from must be vehicle ids"),
+])
+def test_bad_receive_side_specs_are_one_clear_error(spec, message):
+    with pytest.raises(ValueError, match=message.replace("|", r"\|")):
+        parse_fault(spec)
+
+
+@pytest.mark.parametrize("specs, message", [
+    (["zenoh-drop:share=0.4,keys=plan,vehicle=3,from=4"], "vehicle 4 not in 1..3"),
+    (["zenoh-drop:share=0.4,keys=plan,vehicle=3,from=1",
+      "zenoh-drop:share=0.1,keys=plan|state,vehicle=3,from=1|2,at=2"], "overlap"),
+    (["zenoh-drop:share=0.4,keys=plan,vehicle=3,from=1", "restart:vehicle=3,at=2"],
+     "receive-side Zenoh fault on a restarted daemon"),
+])
+def test_receive_side_specs_are_checked_against_the_run(specs, message):
+    with pytest.raises(ValueError, match=message):
+        check_faults([parse_fault(s) for s in specs], 3, DURATION_S)
+
+
+def test_receive_side_and_publish_side_faults_on_one_daemon_coexist():
+    specs = ["zenoh-drop:share=0.4,keys=plan,vehicle=3,from=1",
+             "zenoh-drop:share=0.4,keys=plan,vehicle=3",          # what 3 publishes
+             "zenoh-drop:share=0.4,keys=plan,vehicle=3,from=2"]   # another sender
+    faults = [parse_fault(s) for s in specs]
+    check_faults(faults, 3, DURATION_S)
+    assert [parse_fault(fault_spec(f)) for f in faults] == faults
+    assert daemon_spec(faults[0], seed=5) == "zenoh-drop:share=0.4,keys=plan,from=1,seed=5"

@@ -121,10 +121,12 @@ _WALL_KEYS = ("wall_s", "solve_time_median_s", "modes_at_mission_end")
 
 @pytest.mark.slow
 def test_the_run_records_lose_nothing_that_was_received(seeded_run):
-    """Every State and Plan the daemons published reached the run's observer, was accepted
-    (lockstep: nothing is lost on loopback, and nothing valid is refused), and is in the
-    run's records: recording.npz holds every State, plans.json every Plan."""
-    run, _, out, _ = seeded_run
+    """Every State, Plan and Status the daemons published reached the run's observer, was
+    accepted (lockstep: nothing is lost on loopback, and nothing valid is refused), and is
+    in the run's records: recording.npz holds every State, plans.json every Plan,
+    statuses.jsonl every Status.  Every velocity setpoint a daemon sent reached its
+    vehicle, and recording.npz and the .tlog hold each one."""
+    run, res, out, _ = seeded_run
     recording = np.load(out / "recording.npz")
     plans = json.loads((out / "plans.json").read_text())
     daemons = [json.loads(p.read_text())["counters"] for p in sorted(out.glob("daemon*.json"))]
@@ -139,6 +141,34 @@ def test_the_run_records_lose_nothing_that_was_received(seeded_run):
     # every recorded State is a distinct message (no duplicates padding the count)
     keys = set(zip(recording["state_vehicle"].tolist(), recording["state_t"].tolist()))
     assert len(keys) == recording["state_t"].size
+    # Status: published (the daemon's bus counter, which includes the final STOPPED one of
+    # its shutdown) = received = accepted by the observer = one line each in statuses.jsonl
+    lines = [json.loads(x) for x in (out / "statuses.jsonl").read_text().splitlines()]
+    acc = json.loads((out / "records.json").read_text())
+    assert acc == json.loads(json.dumps(_jsonable(res.record["records"])))
+    for vid, c in zip((1, 2, 3), daemons):
+        mine = [x for x in lines if x["vehicle_id"] == vid]
+        assert c["status.published"] == acc["status"][str(vid)]["published"] == \
+            acc["status"][str(vid)]["recorded"] == len(mine) > 2 * 15, (vid, acc["status"])
+        assert len({x["t_s"] for x in mine}) == len(mine) and mine[-1]["mode"] == "stopped"
+    assert observed["status.received"] == observed["status.accepted"] == len(lines)
+    # setpoints: the daemon's stream sent = its tap read = forwarded to the autopilot = what
+    # the autopilot received and accepted = recorded (recording.npz, and the .tlog, which
+    # holds the ground station's traffic too but no setpoint of its) - the last one
+    # included: the shutdown's zero, at the mission's end
+    for vid, c in zip((1, 2, 3), daemons):
+        sp = acc["setpoints"][str(vid)]
+        rec = recording[f"setpoints_{vid}"]
+        in_tlog = sum(1 for r in read_tlog(out / f"vehicle{vid}.tlog")
+                      if r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
+        assert c["mavlink.setpoints_sent"] == sp["sent"] == sp["read"] == sp["forwarded"] == \
+            sp["vehicle_received"] == sp["vehicle_accepted"] == sp["recorded"] == \
+            rec.shape[0] == in_tlog > 250, sp
+        assert sp["dropped_closed"] == sp["dropped_link_lost"] == sp["send_failed"] == 0
+        # no datagram lost from the tap to the autopilot (the rule's precondition)
+        assert sp["datagrams_lost_to_vehicle"] == 0, sp
+        assert np.all(rec[-1, 1:] == 0.0) and \
+            abs(rec[-1, 0] - recording["t_handover"] - 15.0) < 1e-6, rec[-3:]
 
 
 def _daemon_differences(out_a, out_b) -> dict:
