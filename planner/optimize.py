@@ -849,36 +849,76 @@ class LocalPlanner(_Solver):
         if result.status is SolveStatus.INFEASIBLE and self.cfg.relax_connectivity \
                 and any(nb.tree_edge for nb in neighbours):
             # connectivity is a performance constraint, collision a safety one: rather than
-            # keep a plan that no longer fits the others', drop the tree edges and retry
-            n_con = self.cfg.n_samples - 1
-            relaxed = lbg.copy()
-            for k in range(len(neighbours)):
-                relaxed[(2 * k + 1) * n_con:(2 * k + 2) * n_con] = -np.inf
-            retry, plans = self._run(self.built, x0, p, relaxed, t0_s, horizon_s, 1,
-                                     self.current, False)
-            result = replace(retry, message=f"connectivity relaxed; {retry.message}",
-                             solve_time_s=result.solve_time_s + retry.solve_time_s)
+            # keep a plan that no longer fits the others', relax the tree edges and retry,
+            # in two stages: first a long edge need no longer shrink (it still may not
+            # grow); only if that is infeasible too are the tree edges dropped.  Dropping
+            # them at once let a robot with two conflicting edges fly off (docs/results.md)
+            for stage, relaxed in (("tree edges may not grow", self._not_growing(lbg, values,
+                                                                                 neighbours)),
+                                   ("tree edges dropped", self._without_tree_edges(
+                                       lbg, len(neighbours)))):
+                retry, plans = self._run(self.built, x0, p, relaxed, t0_s, horizon_s, 1,
+                                         self.current, False)
+                result = replace(retry, message=f"connectivity relaxed ({stage}); {retry.message}",
+                                 solve_time_s=result.solve_time_s + retry.solve_time_s)
+                if retry.status is not SolveStatus.INFEASIBLE:
+                    break
         if plans:
             self.current = plans[0]
-        elif self.current is not None and not self._clear_of_neighbours(
-                self.current, own_pose0, t0_s, horizon_s, values, len(neighbours)):
-            # the plan in force would bring the robot within yl of a neighbour's plan:
-            # brake (zero inputs) instead of flying it
-            self.current = InputSpline(t0_s, horizon_s, np.zeros((KAPPA, self.cfg.n_ctrl)),
-                                       self.cfg.degree)
-            result = replace(result, plan=self.current, kept_previous=False,
-                             message=f"{result.message}; previous plan unsafe: braking")
+        elif self.current is not None:
+            unsafe = self._kept_plan_unsafe(self.current, own_pose0, t0_s, horizon_s, values,
+                                            neighbours)
+            if unsafe:
+                # the plan in force would bring the robot within yl of a neighbour's plan,
+                # or stretch a tree edge beyond what it is now (the neighbours have
+                # re-planned without honouring it: flying it on lost a robot in Table III):
+                # brake (zero inputs) instead of flying it
+                self.current = InputSpline(t0_s, horizon_s,
+                                           np.zeros((KAPPA, self.cfg.n_ctrl)), self.cfg.degree)
+                result = replace(result, plan=self.current, kept_previous=False,
+                                 message=f"{result.message}; previous plan {unsafe}: braking")
         return result
 
-    def _clear_of_neighbours(self, plan: InputSpline, own_pose0, t0_s: float, horizon_s: float,
-                             values: dict, n_neighbours: int) -> bool:
-        """True if ``plan`` keeps yl from every neighbour's predicted samples."""
-        own = predict_poses(own_pose0, plan, t0_s, horizon_s, self.cfg.n_steps)[1:, :3]
+    def _edge_d0(self, values: dict, k: int) -> float:
+        """Distance to neighbour slot k at the planning instant (sample 0)."""
+        return float(np.linalg.norm(np.asarray(values[f"pos{k}"])[0]
+                                    - np.asarray(values["pose0"])[:3]))
+
+    def _not_growing(self, lbg: np.ndarray, values: dict, neighbours) -> np.ndarray:
+        """Lower bounds with each tree edge's row ``allowed(t) - d >= 0`` turned into
+        ``max(keep_within, d0) - d >= 0``: the shrink requirement of a long edge lifted."""
+        cfg, n_con = self.cfg, self.cfg.n_samples - 1
+        h = float(values["h"])
+        t_s = 0.5 * h * np.arange(1, cfg.n_samples)
+        out = lbg.copy()
+        for k, nb in enumerate(neighbours):
+            if nb.tree_edge:
+                d0 = self._edge_d0(values, k)
+                allowed = np.maximum(cfg.keep_within_m, d0 - cfg.separation_speed_m_s * t_s)
+                out[(2 * k + 1) * n_con:(2 * k + 2) * n_con] = allowed - max(cfg.keep_within_m, d0)
+        return out
+
+    def _without_tree_edges(self, lbg: np.ndarray, n_neighbours: int) -> np.ndarray:
+        n_con = self.cfg.n_samples - 1
+        out = lbg.copy()
         for k in range(n_neighbours):
-            nbr = np.asarray(values[f"pos{k}"])[1:]
-            if np.min(np.linalg.norm(own - nbr, axis=1)) < self.cfg.collision_m:
-                return False
-        return True
+            out[(2 * k + 1) * n_con:(2 * k + 2) * n_con] = -np.inf
+        return out
+
+    def _kept_plan_unsafe(self, plan: InputSpline, own_pose0, t0_s: float, horizon_s: float,
+                          values: dict, neighbours) -> str:
+        """Why ``plan`` may not be flown on (empty if it may): it comes within yl of a
+        neighbour's predicted samples, or takes a tree edge beyond ``max(keep_within, d0)``
+        (d0: the edge now), a bound the solver's own rows never exceed."""
+        own = predict_poses(own_pose0, plan, t0_s, horizon_s, self.cfg.n_steps)[1:, :3]
+        for k, nb in enumerate(neighbours):
+            d = np.linalg.norm(own - np.asarray(values[f"pos{k}"])[1:], axis=1)
+            if np.min(d) < self.cfg.collision_m:
+                return "unsafe"
+            if nb.tree_edge and np.max(d) > max(self.cfg.keep_within_m, self._edge_d0(values, k)) \
+                    + FEASIBILITY_TOL_M:
+                return "stretches a tree edge"
+        return ""
 
 
 class CentralPlanner(_Solver):

@@ -189,7 +189,8 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
     true[0] = q
     solve_times, status = [], {}
     guard_events = {"trips": 0, "brake_steps": 0, "guard_replans": 0}
-    conn = {"relaxed_solves": 0, "no_neighbour_skips": 0, "isolated_robot_steps": 0}
+    conn = {"relaxed_solves": 0, "no_neighbour_skips": 0, "recovery_solves": 0,
+            "isolated_robot_steps": 0}
     diag = diagnostics
     if diag is not None:
         diag.update(solves=[], trees=[], x_hat=np.zeros((k_steps + 1, n - 1, KAPPA)),
@@ -244,12 +245,18 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
             view = op.local_view(i, poses0, plans, inv, parent, priors, cfg.d_up_m,
                                  guard_band_m=band)
             if not view:
+                # nobody within range: the robot plans its way back instead of flying on
+                # (which lost robots in Table III, docs/results.md).  Its tree edge is the
+                # nearest robot by the broadcast estimates (communication outreaches the
+                # ranging radio), a long edge that must shrink at separation_speed_m_s;
+                # every robot is in its view for collision avoidance (beyond Du they add
+                # no information)
                 conn["no_neighbour_skips"] += 1
-                if diag is not None:    # nobody within range: the plan in force stays
-                    diag["solves"].append({"t": t, "robot": i, "parent": parent.get(i),
-                                           "tree": [], "status": "no_neighbour",
-                                           "kept_previous": True, "message": "", "solve_s": 0.0})
-                continue
+                conn["recovery_solves"] += 1
+                d = np.linalg.norm(poses0[:, :3] - poses0[i, :3], axis=1)
+                d[i] = np.inf
+                view = op.local_view(i, poses0, plans, inv, {i: int(np.argmin(d))}, priors,
+                                     np.inf, guard_band_m=band)
             res = planners[i].solve(t, horizon, poses0[i], priors.get(i), view,
                                     initial=plans[i] if first else None, warm=not first)
             record(res)

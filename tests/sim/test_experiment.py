@@ -133,3 +133,28 @@ def test_refly_reproduces_the_protocols_flight(tiny_run):
     assert len(diag["solves"]) == rec["n_solves"] and diag["x_hat"].shape[0] == ep.inputs.shape[0] + 1
     with pytest.raises(ValueError, match="random"):
         ex.refly(TINY, 0, 0, "random")
+
+
+def test_a_robot_beyond_range_of_everyone_plans_its_way_back():
+    # Table III lost robots that were beyond Du of all others: nobody re-planned them and
+    # they flew on.  Robot 2 starts 9 m from the nearest robot: it now plans with the
+    # nearest robot (by the broadcast estimates) as a long tree edge, which may never grow
+    # and must shrink at separation_speed_m_s (0.25 m/s) against the predicted motion.
+    from sim.kinematic import plan_episode
+    from planner.model import leader_frame_state
+    cfg = EpisodeConfig(tf_s=6.0, replan_period_s=1.5, min_horizon_s=1.0,
+                        planner=PlannerConfig(n_steps=8, max_wall_time_s=60.0))
+    q0 = np.array([[0.0, 0.0, 0.0, 0.0], [3.0, 0.0, 0.0, 0.5], [-9.0, 0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(6)
+    plans = ex.random_paths(rng, 3, cfg, 0.2)
+    diag = {}
+    ep = plan_episode(q0, plans, "same", leader_frame_state(q0), rng, cfg, diagnostics=diag)
+    assert ep.connectivity["recovery_solves"] >= 1
+    mine = [s for s in diag["solves"] if s["robot"] == 2]
+    assert mine and all(s["tree"] == [0] for s in mine)     # the leader is nearest
+    tp = ep.true_poses
+    nearest = np.min([np.linalg.norm(tp[:, 2, :3] - tp[:, j, :3], axis=1) for j in (0, 1)], axis=0)
+    assert nearest.max() <= 9.0 + 1e-6
+    assert nearest[-1] <= 9.0 - cfg.planner.separation_speed_m_s * cfg.tf_s
+    # back within range before tf: the steps it spent beyond Du of all are fewer than all
+    assert ep.connectivity["isolated_robot_steps"] < cfg.n_steps

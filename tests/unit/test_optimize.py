@@ -335,3 +335,47 @@ def test_pair_found_inside_the_collision_distance_must_separate_and_can():
     lb = CFG.collision_lower_bounds(1.2, 0.0, TF)
     assert lb[0] < 0.0 and lb[-1] == 0.0
     assert np.all(CFG.collision_lower_bounds(3.0, 0.0, TF) == 0.0)
+
+
+def test_conflicting_long_edges_are_relaxed_to_not_growing_before_being_dropped():
+    """Two hovering tree neighbours 6 m away on opposite sides (Table III's conflicting
+    edges): both cannot shrink (d1 + d2 >= 12 m for any position), so the problem is
+    infeasible; the first relaxation lifts only the shrink requirement, and the plan keeps
+    both edges within their present 6 m on the solver's grid (dropping the edges, as before,
+    let the robot fly wherever the information was)."""
+    q, plans = scenario(3)
+    nbrs, priors = follower_problem(q, plans)
+    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
+    pose = np.array([0.0, 0.0, 0.0, 0.0])
+    sides = [op.NeighbourInfo(0, np.array([6.0, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise, True),
+             op.NeighbourInfo(2, np.array([-6.0, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise, True)]
+    res = planner.solve(0.0, TF, pose, priors[1], sides, initial=plans[1], warm=False)
+    assert res.status.converged, res.message
+    assert "connectivity relaxed (tree edges may not grow)" in res.message
+    own = op.predict_poses(pose, res.plan, 0.0, TF, CFG.n_steps)[1:, :3]
+    for nb in sides:
+        d = np.linalg.norm(own - nb.pose0[:3], axis=1)
+        # IPOPT's constraint tolerance (1e-4, scaled) on distances of a few metres
+        assert d.max() <= 6.0 + 1e-3, (nb.vehicle_id, d.max())
+
+
+def test_kept_plan_that_stretches_a_tree_edge_is_replaced_by_braking():
+    """A failed solve keeps the plan in force only if that plan keeps each tree edge within
+    max(keep_within, its length now): a plan flying away from its tree parent (the Table III
+    robot lost after a solve hit the wall cap) is replaced by zero inputs."""
+    q, plans = scenario(3)
+    nbrs, priors = follower_problem(q, plans)
+    pose = np.array([0.0, 0.0, 0.0, 0.0])
+    parent = [op.NeighbourInfo(0, np.array([4.0, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise, True)]
+    away = InputSpline(0.0, TF, np.vstack([np.full(CFG.n_ctrl, -0.5), np.zeros((3, CFG.n_ctrl))]))
+    towards = InputSpline(0.0, TF, np.vstack([np.full(CFG.n_ctrl, 0.05), np.zeros((3, CFG.n_ctrl))]))
+    for plan, brakes in ((away, True), (towards, False)):
+        hurried = op.LocalPlanner(replace(CFG, max_wall_time_s=1e-4), op.Role.FOLLOWER, 2)
+        hurried.current = plan
+        res = hurried.solve(0.0, TF, pose, priors[1], parent)
+        assert res.status is op.SolveStatus.TIMEOUT
+        if brakes:      # 4 m growing to 11.5 m: beyond max(5, 4) m
+            assert not res.kept_previous and "stretches a tree edge: braking" in res.message
+            assert np.all(res.plan.control_points == 0.0) and hurried.current is res.plan
+        else:           # 4 m shrinking to 3.25 m (yl + clearance is 1 m): flown on
+            assert res.kept_previous and res.plan is plan
