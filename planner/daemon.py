@@ -333,6 +333,7 @@ class Daemon:
         self._present_at_start: frozenset[int] | None = None
         self._first_step: int | None = None
         self._first_ack: dict[int, TickAck] = {}   # the first ack received from each
+        self._reappeared: set[int] = set()         # token went (and came): floors in _first_ack
         self._acked_since_up: set[int] = set()
         self._went_away: set[int] = set()
         self._fence_state_t = -1.0                 # what this daemon published (own fences)
@@ -360,6 +361,9 @@ class Daemon:
             if self.lockstep:
                 on_message(self._on_peer_message,
                            kinds=[Kind.STATE, Kind.PLAN, Kind.TWIST, Kind.TICK])
+                on_presence = getattr(bus, "on_presence", None)
+                if callable(on_presence):
+                    on_presence(self._on_peer_join, self._on_peer_leave)
         elif self.lockstep:
             raise ValueError("lockstep needs a bus with on_message")
 
@@ -444,8 +448,8 @@ class Daemon:
                     break
                 if isinstance(c, AckedStep):
                     self._counters["lockstep.step_from_ack"] += 1
-                    log.warning("lockstep: no Clock of step %d arrived; taken from vehicle "
-                                "%d's acknowledgement of it", c.step, c.acked_by)
+                    log.warning("lockstep: step %d taken from vehicle %d's acknowledgement "
+                                "(no Clock of it yet after a resync wait)", c.step, c.acked_by)
                 if last is not None and c.step > last + 1:
                     self._counters["lockstep.steps_skipped"] += c.step - last - 1
                 self._sync_peers(c.step, stop)
@@ -491,6 +495,25 @@ class Daemon:
                     vid, collections.deque(maxlen=64)).append(msg)
             self._peer_cond.notify_all()
 
+    def _on_peer_leave(self, vid: int) -> None:
+        """Lockstep: a neighbour's token went (Zenoh thread).  Either side's session may be
+        re-established later (this daemon's, after a freeze longer than the Zenoh lease:
+        every neighbour goes and comes back): what the neighbour published meanwhile never
+        arrives, so the first ack received from it after its token is back is its new floor
+        (:meth:`_have_fenced`; a neighbour up since this daemon started has none)."""
+        with self._peer_lock:
+            self._first_ack.pop(vid, None)
+            self._reappeared.add(vid)
+            self._peer_cond.notify_all()
+
+    def _on_peer_join(self, vid: int) -> None:
+        """Lockstep: a neighbour's token came back (Zenoh thread): see :meth:`_on_peer_leave`
+        (the acks received while it was away, e.g. the simulator's stand-ins, are no floor)."""
+        with self._peer_lock:
+            if vid in self._reappeared:
+                self._first_ack.pop(vid, None)
+                self._peer_cond.notify_all()
+
     def _have_fenced(self, vid: int, ack: TickAck) -> bool:
         """Every message ``ack`` names has arrived from ``vid`` (caller holds the lock).
 
@@ -498,9 +521,11 @@ class Daemon:
         subscribed after a named message was published: what the first acknowledgement it
         received from ``vid`` names (and anything older) is not waited for, it can never
         arrive (one publisher's messages on a key arrive in order); newer ones were
-        published after it subscribed."""
+        published after it subscribed.  The same once ``vid``'s token has gone (a session
+        re-established: :meth:`_on_peer_leave`), from the first ack since it came back."""
         h = self._peer_hist
-        floor = self._first_ack.get(vid) if (self._first_step or 0) > 0 else None
+        late = (self._first_step or 0) > 0 or vid in self._reappeared
+        floor = self._first_ack.get(vid) if late else None
         need_state = ack.state_t_s >= 0 and (floor is None or ack.state_t_s > floor.state_t_s)
         need_twist = ack.twist_t_s >= 0 and (floor is None or ack.twist_t_s > floor.twist_t_s)
         need_plan = ack.plan_seq > 0 and (floor is None or ack.plan_seq > floor.plan_seq)

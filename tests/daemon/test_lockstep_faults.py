@@ -230,5 +230,34 @@ def test_a_daemon_waiting_for_the_next_step_repeats_its_last_acknowledgement(rig
     assert c["tick.count"] == 3, c
 
 
+def test_a_neighbour_back_after_its_token_went_is_not_waited_for_what_it_sent_meanwhile(rig):
+    """After a freeze longer than the Zenoh lease the thawed daemon's session is
+    re-established: every neighbour's token goes and comes back in its view, and what they
+    published in between never arrives.  Their acknowledgements keep naming their last
+    Plan (published meanwhile; a follower replans every T_r) until the next one: waiting
+    for it cost 30 s every other step in a 4-vehicle freeze run.  The first ack received
+    since the token came back is the floor; newer messages are waited for again."""
+    ls = Lockstep(rig, "lsfault7")
+    for k in range(3):
+        ls.step(k)
+    ls.peer.close()
+    assert wait(lambda: 1 not in ls.bus.alive())
+    ls.step(3, peer_acks=False)
+    ls.peer = ls.open_peer()
+    assert wait(lambda: 1 in ls.bus.alive())
+    # its first ack since it is back names Plan 5, sent while this daemon could not hear it
+    ls.peer.publish_tick(TickAck(1, 3, 3 * TS + 1e-6, -1.0, -1.0, 5))
+    ls.clock(4)
+    assert ls.acked(4, WAIT_S), ls.d.counters()
+    # a newer Plan named: waited for until it arrives
+    ls.peer.publish_tick(TickAck(1, 4, 4 * TS + 1e-6, -1.0, -1.0, 6))
+    ls.clock(5)
+    assert not ls.acked(5, WAITS_S)
+    ls.peer.publish_plan(Plan(1, 6, 5 * TS, 8.0, np.zeros((4, 6)), np.zeros(4),
+                              np.zeros((4, 4)), 3))
+    assert ls.acked(5, WAIT_S)
+    assert ls.d.counters().get("lockstep.peer_timeout", 0) == 0
+
+
 if __name__ == "__main__":   # pragma: no cover
     pytest.main([__file__, "-q"])
