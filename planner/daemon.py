@@ -1288,7 +1288,10 @@ class Daemon:
             return
         self._last_solve_s = float(res.solve_time_s)
         late = finished_s - job.t0_s > self.config.planner.deadline_s
-        if not res.status.accepted or res.kept_previous:
+        # a failed solve whose plan in force was unsafe comes back with a braking plan
+        # (zero inputs, planner.optimize.LocalPlanner.solve): fly and publish that one
+        braking = not res.status.accepted and not res.kept_previous and res.plan is not None
+        if (not res.status.accepted or res.kept_previous) and not braking:
             self._counters[f"solve.{res.status.value}"] += 1
             self._solver_ok = False
             return
@@ -1296,10 +1299,15 @@ class Daemon:
             self._counters["solve.late"] += 1
             self._solver_ok = False
             return
-        self._counters["solve.accepted"] += 1
-        if not res.status.converged:          # a capped solve's feasible iterate (FEASIBLE)
-            self._counters[f"solve.accepted_{res.status.value}"] += 1
-        self._solver_ok = True
+        if braking:
+            self._counters[f"solve.{res.status.value}"] += 1
+            self._counters["solve.braking_plan"] += 1
+            self._solver_ok = False
+        else:
+            self._counters["solve.accepted"] += 1
+            if not res.status.converged:      # a capped solve's feasible iterate (FEASIBLE)
+                self._counters[f"solve.accepted_{res.status.value}"] += 1
+            self._solver_ok = True
         self.plan = res.plan
         self._plan_seq += 1
         if self.config.planner.horizon_mode == "fixed_tf" and \

@@ -14,6 +14,7 @@ from flight import protocol
 from planner.config import parse_swarm_config
 from planner.optimize import LocalPlanner, PlanResult, Role, SolveStatus
 from planner.peers import Health, LeaderTwist, Mode, Plan
+from planner.spline import InputSpline
 from tests.daemon.helpers import ScriptedRadio, TrackingVehicle, WAIT_S
 
 
@@ -217,6 +218,46 @@ def test_failed_solves_keep_the_last_plan_while_valid_then_brake_hold_and_stop(r
     assert d.link.telemetry().stream == "idle"
     st = observer.latest_statuses()[2]
     assert st.mode is Mode.HOLDING and not st.health & Health.PLAN_VALID
+
+
+class InjectedBraking(LocalPlanner):
+    """The real planner, with a switch that makes every later solve come back the way
+    LocalPlanner.solve reports a failed solve whose plan in force was unsafe (a collision or
+    a stretched tree edge): not accepted, a zero-input plan instead of the kept one."""
+
+    braking = False
+
+    def solve(self, t0_s, horizon_s, *args, **kw):
+        if not self.braking:
+            return super().solve(t0_s, horizon_s, *args, **kw)
+        time.sleep(0.05)
+        self.current = InputSpline(t0_s, horizon_s, np.zeros((4, self.cfg.n_ctrl)), self.cfg.degree)
+        return PlanResult(SolveStatus.TIMEOUT, self.current, float("nan"), float("nan"), 0, 0.05,
+                          False, "injected; previous plan stretches a tree edge: braking")
+
+
+def test_a_braking_plan_from_a_failed_solve_is_flown_and_published(rig):
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    leader = FakeLeader(rig.bus("brk", 1))
+    observer = rig.bus("brk")
+    cfg = config()
+    planner = InjectedBraking(cfg.planner.planner_config(), Role.FOLLOWER, 1,
+                              cfg.planner.objective_enum)
+    d = rig.daemon(2, cfg, veh, "brk", planner=planner)
+    assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0)
+    planner.braking = True
+    assert wait(lambda: (leader.twist() or True)
+                and d.counters().get("solve.braking_plan", 0) >= 1, 30.0), d.counters()
+    assert np.all(d.plan.control_points == 0.0)
+    assert d.counters().get("solve.timeout", 0) >= 1
+    assert observer.wait_until(lambda: (p := observer.latest_plan(2)) is not None
+                               and np.all(np.asarray(p.control_points) == 0.0), WAIT_S)
+    # the commands follow the zero plan: after the slew limiter (1 m/s^2 from at most
+    # 1.7 m/s), within 2 s every setpoint is zero
+    pump(leader.twist, 2.0)
+    tail = veh.setpoints[-5:]
+    assert tail and all(np.all(setpoint_frd(s) == 0) for s in tail), [setpoint_frd(s) for s in tail]
+    assert d.mode is Mode.DEGRADED
 
 
 # ---------------------------------------------------------------- stale neighbour plans
