@@ -383,6 +383,8 @@ class TelemetrySnapshot:
     landed_state: Reading[LandedState]
     link_alive: bool
     heartbeat_age_s: float
+    #: LOCAL_POSITION_NED x, y, z (m, NED, origin at the autopilot's home: z = -height)
+    pos_local_ned_m: Reading[tuple[float, float, float]] = Reading(None, math.inf)
 
 
 @dataclass(frozen=True)
@@ -508,6 +510,7 @@ class VehicleLink:
         self._vel = _Slot()
         self._yaw_rate = _Slot()
         self._landed = _Slot()
+        self._pos_ned = _Slot()
         self._home_amsl_m = _Slot()
         self._streamers: list[SetpointStreamer] = []
         self._packets_sent = 0
@@ -729,6 +732,10 @@ class VehicleLink:
                 elif att is not None:
                     v = frames.ned_to_heading_frd([msg.vx, msg.vy, msg.vz], att.yaw_ned_rad)
                     self._set_velocity(frames.frd_to_flu(v), now, mtype)
+                if _finite(msg.x, msg.y, msg.z):
+                    self._pos_ned.set((float(msg.x), float(msg.y), float(msg.z)), now)
+                else:
+                    self._reject("non_finite", "LOCAL_POSITION_NED position")
             elif mtype == "ODOMETRY":
                 self._on_odometry(msg, now)
             elif mtype == "EXTENDED_SYS_STATE":
@@ -840,6 +847,7 @@ class VehicleLink:
                 landed_state=self._landed.reading(now),
                 link_alive=hb.age_s <= self.config.link_timeout_s,
                 heartbeat_age_s=hb.age_s,
+                pos_local_ned_m=self._pos_ned.reading(now),
             )
 
     def stats(self) -> LinkStats:

@@ -37,6 +37,7 @@ import numpy as np
 from planner.estimation import EstimationConfig
 from planner.model import D_LOW_M, D_UP_M
 from planner.optimize import Objective, PlannerConfig
+from planner.safety import AltitudeFloor
 
 __all__ = [
     "SwarmConfigError", "SwarmSpec", "EstimationSection", "PlanningSection", "SafetySection",
@@ -243,16 +244,31 @@ class SafetySection:
     range_guard: bool = True
     guard_latency_s: float = 0.25
     guard_range_max_age_s: float = 0.25   # older ranges neither trip nor clear the guard
+    # altitude floor (planner.safety.AltitudeFloor, docs/daemon.md): no descent command below
+    # floor_m above home (0: off); braking at floor_decel_m_s2 after floor_latency_s, which
+    # is 4 x the SITL vertical velocity loop's 0.25 s lag (no overshoot: critical damping)
+    floor_m: float = 0.5
+    floor_decel_m_s2: float = 1.0
+    floor_latency_s: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("plan_max_age_s", "neighbour_plan_max_age_s", "telemetry_max_age_s",
-                     "neighbour_timeout_s", "guard_latency_s", "guard_range_max_age_s"):
+                     "neighbour_timeout_s", "guard_latency_s", "guard_range_max_age_s",
+                     "floor_decel_m_s2"):
             _number(f"safety.{name}", getattr(self, name), lo=0.0, lo_open=True)
+        _number("safety.floor_m", self.floor_m, lo=0.0)
+        _number("safety.floor_latency_s", self.floor_latency_s, lo=0.0)
         _boolean("safety.range_guard", self.range_guard)
         for name in ("brake_s", "hold_s"):
             _number(f"safety.{name}", getattr(self, name), lo=0.0)
         _choice("safety.after_hold", self.after_hold, ("stop_stream", "hold"))
         _boolean("safety.auto_engage", self.auto_engage)
+
+    def altitude_floor(self) -> AltitudeFloor | None:
+        """The altitude floor, or None when ``floor_m`` is 0 (off)."""
+        if self.floor_m == 0:
+            return None
+        return AltitudeFloor(self.floor_m, self.floor_decel_m_s2, self.floor_latency_s)
 
 
 @dataclass(frozen=True)

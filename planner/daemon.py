@@ -278,6 +278,8 @@ class Daemon:
         self._guard = RangeGuardMonitor(guard) if sf.range_guard else None
         self._guard_band_m = guard.band_m if sf.range_guard else 0.0
         self._guard_brake = False
+        self._floor = sf.altitude_floor()          # None: off (safety.floor_m = 0)
+        self._floor_alt_m: float | None = None     # own height above home this tick (fresh)
         self._own_ranges: dict[int, tuple[float, float]] = {}   # peer id -> (t, range m)
         self.ekf: DecentralizedEKF | None = None
         self._counters: collections.Counter[str] = collections.Counter()
@@ -448,8 +450,8 @@ class Daemon:
                     break
                 if isinstance(c, AckedStep):
                     self._counters["lockstep.step_from_ack"] += 1
-                    log.warning("lockstep: step %d taken from vehicle %d's acknowledgement "
-                                "(no Clock of it yet after a resync wait)", c.step, c.acked_by)
+                    log.info("lockstep: step %d taken from vehicle %d's acknowledgement "
+                             "(no Clock of it yet after a resync wait)", c.step, c.acked_by)
                 if last is not None and c.step > last + 1:
                     self._counters["lockstep.steps_skipped"] += c.step - last - 1
                 self._sync_peers(c.step, stop)
@@ -1356,6 +1358,8 @@ class Daemon:
     # -- command
     def _command(self, now: float, tel: VehicleTelemetry, have_neighbours: bool) -> None:
         sf = self.config.safety
+        fresh = tel.alt_above_home_m is not None and tel.altitude_age_s <= sf.telemetry_max_age_s
+        self._floor_alt_m = tel.alt_above_home_m if fresh else None
         if not tel.link_alive:
             # waiting for the vehicle (init), or lost it (fault): no command is sent, so a
             # running stream brakes and stops on its own (flight.link.SetpointStreamer) and
@@ -1438,6 +1442,16 @@ class Daemon:
                 u = self._slewed(u, now, release)
             else:                      # a brake is never delayed; the limiter follows it
                 self._slew_u, self._slew_t = u.copy(), now
+        if self._floor is not None:    # the last word on a descent (planner.safety)
+            fc = self._floor.clip(float(u[2]), self._floor_alt_m)
+            if fc.clipped:
+                u = u.copy()
+                u[2] = fc.vz_up_m_s
+                self._counters["floor.clipped_ticks"] += 1
+                if self._floor_alt_m is None:
+                    self._counters["floor.no_altitude_ticks"] += 1
+                if self._slew_u is not None:       # the limiter follows the clipped command
+                    self._slew_u[2] = fc.vz_up_m_s
         self._last_cmd = u
         try:
             self.link.update_setpoint(tuple(float(v) for v in u[:3]), float(u[3]), now)

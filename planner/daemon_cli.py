@@ -86,11 +86,13 @@ class FlightLinkAdapter:
             else:
                 threading.Thread(target=self._request, name="cg-telemetry-request",
                                  daemon=True).start()
-        vel, yaw = snap.vel_body_flu_m_s, snap.yaw_rate_flu_rad_s
+        vel, yaw, pos = snap.vel_body_flu_m_s, snap.yaw_rate_flu_rad_s, snap.pos_local_ned_m
         return VehicleTelemetry(
             link_alive=snap.link_alive, vel_body_flu_m_s=vel.value,
             yaw_rate_flu_rad_s=yaw.value, velocity_age_s=max(vel.age_s, yaw.age_s),
-            armed=snap.armed.value, mode=snap.mode.value, stream=self.streamer.status.value)
+            armed=snap.armed.value, mode=snap.mode.value, stream=self.streamer.status.value,
+            alt_above_home_m=None if pos.value is None else -pos.value[2],
+            altitude_age_s=pos.age_s)
 
     def _request(self) -> None:
         try:

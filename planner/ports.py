@@ -211,7 +211,8 @@ class VehicleTelemetry:
     (counter-clockwise) are None if never received; ``velocity_age_s`` is their age (inf if
     never).  ``link_alive``: a vehicle heartbeat within the link timeout.
     ``stream``: the setpoint stream's state (``idle``, ``streaming``, ``braking``,
-    ``stopped_stale``).
+    ``stopped_stale``).  ``alt_above_home_m``: the vehicle's height above its home (m, up;
+    MAVLink LOCAL_POSITION_NED's -z), None if never received, ``altitude_age_s`` its age.
     """
 
     link_alive: bool
@@ -221,6 +222,8 @@ class VehicleTelemetry:
     armed: bool | None
     mode: str | None
     stream: str
+    alt_above_home_m: float | None = None
+    altitude_age_s: float = math.inf
 
 
 class VehicleLinkPort(Protocol):

@@ -1,4 +1,5 @@
-"""Range guard: a collision check on the raw ranges, independent of the estimates.
+"""Range guard (a collision check on the raw ranges, independent of the estimates) and the
+altitude floor.
 
 The planner keeps yl between *estimated* positions (plus a clearance for their uncertainty,
 :func:`planner.optimize.clearance_m`).  Early in a flight the estimates can be wrong by more
@@ -22,6 +23,9 @@ true distance stays above yl.
 
 Pure functions and a frozen configuration; the callers (sim/kinematic.py, the daemon) own
 the braking and the replanning.
+
+The altitude floor (:class:`AltitudeFloor`) is the vertical counterpart at the command
+layer: no descent command below a floor above home, braking from the vehicle's own height.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-__all__ = ["RangeGuard", "GuardAction", "RangeGuardMonitor"]
+__all__ = ["RangeGuard", "GuardAction", "RangeGuardMonitor", "AltitudeFloor", "FloorClip"]
 
 
 @dataclass(frozen=True)
@@ -132,3 +136,85 @@ class RangeGuardMonitor:
         brake = bool(tripped)
         replan = brake and t_s - self._last_replan_s >= self.min_replan_interval_s
         return GuardAction(brake, replan, tripped)
+
+
+# --------------------------------------------------------------------------- altitude floor
+@dataclass(frozen=True)
+class FloorClip:
+    """The floor's verdict on one vertical velocity command."""
+
+    vz_up_m_s: float               # the command to fly (m/s, world z up)
+    clipped: bool                  # the floor reduced a descent (else the input unchanged)
+    max_descent_m_s: float         # the fastest descent allowed at this altitude (>= 0)
+
+
+@dataclass(frozen=True)
+class AltitudeFloor:
+    """A floor under a vehicle: no descent command takes it below ``floor_m`` above home.
+
+    The planner plans in the leader's frame and leaves the vertical input free within its
+    box, so nothing else keeps a vehicle off the ground (an 8-vehicle soak came within
+    0.07 m of it).  The floor acts on the velocity command, from the vehicle's own
+    altitude above home (its autopilot's local position, origin at home).
+
+    Rule: at a height ``d = alt - floor_m`` above the floor the descent speed is at most
+    the speed ``v`` from which the vehicle stops within ``d``, reacting ``latency_s`` late
+    and then braking at ``decel_m_s2``::
+
+        v L + v^2 / (2 a) = d   ->   v = sqrt((a L)^2 + 2 a d) - a L     (0 for d <= 0)
+
+    Near the floor this is ``v ~ d / L``: a proportional approach.  With the autopilot's
+    vertical velocity loop a first-order lag ``tau``, the approach ``tau d'' + d' + d / L = 0``
+    does not overshoot the floor if it is at least critically damped, ``L >= 4 tau``; far
+    above, ``a`` is the braking the vehicle is assumed to deliver (to be chosen below what
+    its velocity loop and thrust margin can do).  Climbing is never clipped (take-off), and
+    a vehicle below the floor is not pushed up, it only may not descend.  An altitude that
+    is unknown (None or not finite) allows no descent.
+
+    Attributes
+    ----------
+    floor_m : the floor's height above home (m), > 0.
+    decel_m_s2 : braking deceleration assumed (m/s^2), > 0.
+    latency_s : reaction time (s) until the braking takes effect, >= 0.
+    """
+
+    floor_m: float
+    decel_m_s2: float
+    latency_s: float
+
+    def __post_init__(self) -> None:
+        for name in ("floor_m", "decel_m_s2"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"AltitudeFloor.{name}: must be finite and > 0, got {value!r}")
+        if not (isinstance(self.latency_s, (int, float)) and math.isfinite(self.latency_s)
+                and self.latency_s >= 0):
+            raise ValueError(f"AltitudeFloor.latency_s: must be finite and >= 0, "
+                             f"got {self.latency_s!r}")
+
+    def max_descent_m_s(self, alt_above_home_m: float | None) -> float:
+        """The fastest descent (m/s, >= 0) allowed at ``alt_above_home_m`` (0 if unknown)."""
+        if alt_above_home_m is None or not math.isfinite(alt_above_home_m):
+            return 0.0
+        d = float(alt_above_home_m) - self.floor_m
+        if d <= 0.0:
+            return 0.0
+        al = self.decel_m_s2 * self.latency_s
+        return math.sqrt(al * al + 2.0 * self.decel_m_s2 * d) - al
+
+    def stopping_distance_m(self, descent_m_s: float) -> float:
+        """Height (m) the vehicle needs above the floor to stop from ``descent_m_s``."""
+        v = max(0.0, float(descent_m_s))
+        return v * self.latency_s + v * v / (2.0 * self.decel_m_s2)
+
+    def clip(self, vz_up_m_s: float, alt_above_home_m: float | None) -> FloorClip:
+        """The vertical command (world z up, m/s) to fly at ``alt_above_home_m``.
+
+        Raises ValueError for a non-finite command (it must never reach the vehicle)."""
+        vz = float(vz_up_m_s)
+        if not math.isfinite(vz):
+            raise ValueError(f"AltitudeFloor.clip: vertical command must be finite, got {vz!r}")
+        vmax = self.max_descent_m_s(alt_above_home_m)
+        if vz < -vmax:
+            return FloorClip(-vmax, True, vmax)
+        return FloorClip(vz, False, vmax)
