@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import bisect
 import collections
-import logging
 import threading
 
 import numpy as np
@@ -35,8 +34,6 @@ from planner.peers.wire import (DEFAULT_LIMITS, Kind, Limits, Plan, TickAck, Wir
                                 message_time_s)
 
 __all__ = ["FaultyPeerBus", "ReceiveDropFilter", "RECEIVE_KINDS"]
-
-_log = logging.getLogger(__name__)
 
 
 def _order(msg) -> float:
