@@ -60,6 +60,10 @@ LOCKSTEP_PEER_TIMEOUT_S = 30.0
 _ACKS_KEPT = 64
 #: lockstep: wall time a tick waits for the solve it submitted (the IPOPT cap bounds it)
 LOCKSTEP_SOLVE_TIMEOUT_S = 120.0
+#: lockstep: for this long (wall) after a neighbour's token came back, a daemon that waits
+#: planner.ports.LOCKSTEP_RESYNC_S for the next step repeats its last ack (a session was
+#: re-established: the ack may be lost); never otherwise (a copy is rejected as a replay)
+LOCKSTEP_ACK_REPEAT_WINDOW_S = 60.0
 
 # --- joining a flight in progress (docs/daemon.md, "Restart and rejoin")
 #: a neighbour's State within this long of the first tick whose trace(P) is below this share
@@ -336,6 +340,7 @@ class Daemon:
         self._first_step: int | None = None
         self._first_ack: dict[int, TickAck] = {}   # the first ack received from each
         self._reappeared: set[int] = set()         # token went (and came): floors in _first_ack
+        self._came_back_mono = -math.inf           # monotonic time a gone token last came back
         self._acked_since_up: set[int] = set()
         self._went_away: set[int] = set()
         self._fence_state_t = -1.0                 # what this daemon published (own fences)
@@ -441,7 +446,9 @@ class Daemon:
 
         def repeat_ack() -> None:    # waited LOCKSTEP_RESYNC_S for a step: the ack may be lost
             self._counters["lockstep.resync_waits"] += 1
-            if sent and self._publish(self.bus.publish_tick, sent[0]):
+            with self._peer_lock:
+                recent = time.monotonic() - self._came_back_mono <= LOCKSTEP_ACK_REPEAT_WINDOW_S
+            if sent and recent and self._publish(self.bus.publish_tick, sent[0]):
                 self._counters["lockstep.ack_repeated"] += 1
         try:
             while not stop.is_set():
@@ -514,6 +521,7 @@ class Daemon:
         with self._peer_lock:
             if vid in self._reappeared:
                 self._first_ack.pop(vid, None)
+                self._came_back_mono = time.monotonic()
                 self._peer_cond.notify_all()
 
     def _have_fenced(self, vid: int, ack: TickAck) -> bool:

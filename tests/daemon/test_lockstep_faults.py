@@ -210,11 +210,15 @@ def test_a_clock_step_that_never_arrived_is_taken_from_a_neighbours_acknowledgem
     assert ls.d.counters().get("lockstep.step_from_ack", 0) == 1
 
 
-def test_a_daemon_waiting_for_the_next_step_repeats_its_last_acknowledgement(rig, monkeypatch):
+def test_a_daemon_waiting_after_a_neighbour_came_back_repeats_its_last_acknowledgement(
+        rig, monkeypatch):
     """The other half of the deadlock: the thawed daemon's own ack of the step may be the
-    message lost across the session re-establishment.  A daemon that has waited
-    LOCKSTEP_RESYNC_S for the next step publishes its last ack again; a simulator (here a
-    bus opened after the ack went out, which never received it) counts it then."""
+    message lost across the session re-establishment (and the neighbours' acks, which the
+    thawed daemon needs, too).  A daemon that has waited LOCKSTEP_RESYNC_S for the next step
+    publishes its last ack again, if a neighbour's token has come back within
+    LOCKSTEP_ACK_REPEAT_WINDOW_S (a session was re-established); a simulator that never
+    received it (here a bus opened after the ack went out) counts it then.  A healthy slow
+    step (no token came back) repeats nothing: a copy is rejected as a replay."""
     monkeypatch.setattr(ports_mod, "LOCKSTEP_RESYNC_S", RESYNC_S)
     ls = Lockstep(rig, "lsfault6")
     for k in range(3):
@@ -223,6 +227,13 @@ def test_a_daemon_waiting_for_the_next_step_repeats_its_last_acknowledgement(rig
     barrier = TickBarrier((2,))
     late.on_message(barrier.on_message, kinds=TickBarrier.kinds)
     assert wait(lambda: 2 in late.alive())
+    assert not barrier.wait_all(2, 2.5 * RESYNC_S)        # waits, repeats nothing
+    c = ls.d.counters()
+    assert c.get("lockstep.resync_waits", 0) >= 2 and c.get("lockstep.ack_repeated", 0) == 0, c
+    ls.peer.close()                                       # the neighbour's session goes ...
+    assert wait(lambda: 1 not in ls.bus.alive())
+    ls.peer = ls.open_peer()                              # ... and is re-established
+    assert wait(lambda: 1 in ls.bus.alive())
     assert barrier.wait_all(2, 2 * RESYNC_S + WAIT_S), ls.d.counters()
     c = ls.d.counters()
     assert c.get("lockstep.ack_repeated", 0) >= 1, c
