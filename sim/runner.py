@@ -176,7 +176,8 @@ class MavlinkTap:
     tap, and gets every autopilot packet while it is enabled.  Every packet crossing is
     written to the .tlog (time stamps: ``epoch0 + sim time``); the daemon's velocity
     setpoints are decoded on the way (``setpoints``: sim time, vx, vy, vz FLU, yaw rate, of
-    every one forwarded to the autopilot), and what became of each is counted
+    every one forwarded to the autopilot during the run; ``setpoints_at_stop``: those the
+    daemon sent at its shutdown, forwarded once it exited), and what became of each is counted
     (``setpoint_counts``: read from the daemon, forwarded, dropped while the daemon's side
     was closed, dropped by a ``mavlink-loss`` fault, failed to send).
     Polled by the simulation loop, so forwarding happens in simulation order.
@@ -213,6 +214,8 @@ class MavlinkTap:
         self._marker_mav = mavlink2.MAVLink(None, srcSystem=LOCKSTEP_MARKER_SYSTEM_ID,
                                             srcComponent=LOCKSTEP_MARKER_COMPONENT_ID)
         self.setpoints: list[tuple[float, float, float, float, float]] = []
+        self.setpoints_at_stop: list[tuple[float, float, float, float, float]] = []
+        self.daemon_stopped = False      # set once its daemon exited (setpoints_at_stop)
         self.setpoint_counts = {"read": 0, "forwarded": 0, "dropped_closed": 0,
                                 "dropped_link_lost": 0, "send_failed": 0,
                                 "undecodable_datagrams": 0}
@@ -280,7 +283,7 @@ class MavlinkTap:
                 self.n_to_ap += 1
                 self.packets["to_vehicle"] += 1
                 self.tlog.write(data, stamp)
-                self.setpoints.extend(sps)
+                (self.setpoints_at_stop if self.daemon_stopped else self.setpoints).extend(sps)
                 self.setpoint_counts["forwarded"] += len(sps)
 
     def _wait(self, socks, done) -> bool:
@@ -1092,6 +1095,7 @@ class SitlRun:
             except (OSError, ValueError, KeyError):
                 continue
             tap = self.taps[d.vehicle_id - 1]
+            tap.daemon_stopped = True
 
             def read_all(tap=tap, sent=sent) -> bool:
                 tap._read_clients(t)
@@ -1241,9 +1245,11 @@ class SitlRun:
           ``--stats-out``; None if it wrote none, e.g. killed), what its tap ``read``,
           ``forwarded`` to the autopilot, dropped while the daemon's side was closed
           (``dropped_closed``), by a ``mavlink-loss`` fault (``dropped_link_lost``), failed
-          to send; ``recorded`` in recording.npz; what the autopilot ``received`` (and
-          accepted) after landing; how many of the datagrams the tap sent it never read
-          (UDP on loopback: 0 unless the kernel dropped one);
+          to send; ``recorded`` in recording.npz (``setpoints_<id>`` and, of those sent at
+          the daemon's shutdown, ``recorded_at_stop`` in ``setpoints_at_stop_<id>``); what
+          the autopilot ``received`` (and accepted) after landing; how many of the
+          datagrams the tap sent it never read (UDP on loopback: 0 unless the kernel
+          dropped one);
         * ``status``: ``published`` by the daemon (``status.published``; None as above) and
           ``recorded`` in statuses.jsonl.
         """
@@ -1260,7 +1266,8 @@ class SitlRun:
             v = tap.vehicle_id
             ap = self.vehicle_setpoints.get(v, {})
             setpoints[v] = {"sent": sent.get(v), **tap.setpoint_counts,
-                            "recorded": len(tap.setpoints),
+                            "recorded": len(tap.setpoints) + len(tap.setpoints_at_stop),
+                            "recorded_at_stop": len(tap.setpoints_at_stop),
                             "vehicle_received": ap.get("received"),
                             "vehicle_accepted": ap.get("accepted"),
                             # the ground station's share of these counts follows wall time
@@ -1312,6 +1319,8 @@ class SitlRun:
             st = sorted(self.states, key=lambda s: (s[0], s[1]))
             plans = sorted(self.plans, key=lambda p: (p["t_start_s"], p["vehicle_id"], p["seq"]))
         sp = {f"setpoints_{t.vehicle_id}": np.array(t.setpoints).reshape(-1, 5) for t in self.taps}
+        sp.update({f"setpoints_at_stop_{t.vehicle_id}": np.array(t.setpoints_at_stop).reshape(-1, 5)
+                   for t in self.taps})
         np.savez_compressed(
             rec, truth_t=tt, truth_poses=tq, t_handover=th,
             state_t=np.array([s[0] for s in st]), state_vehicle=np.array([s[1] for s in st]),

@@ -200,7 +200,7 @@ def test_the_run_records_lose_nothing_that_was_received_under_faults(zenoh_run):
         sp = acc["setpoints"][vid]
         assert sp["sent"] == sp["read"] == sp["forwarded"] == sp["recorded"] == \
             sp["vehicle_received"] == sp["vehicle_accepted"] == \
-            rec[f"setpoints_{vid}"].shape[0] > 100, sp
+            rec[f"setpoints_{vid}"].shape[0] + rec[f"setpoints_at_stop_{vid}"].shape[0] > 100, sp
         assert sp["datagrams_lost_to_vehicle"] == 0, sp
         st = acc["status"][vid]
         assert st["published"] == st["recorded"] == \

@@ -155,20 +155,20 @@ def test_the_run_records_lose_nothing_that_was_received(seeded_run):
     # setpoints: the daemon's stream sent = its tap read = forwarded to the autopilot = what
     # the autopilot received and accepted = recorded (recording.npz, and the .tlog, which
     # holds the ground station's traffic too but no setpoint of its) - the last one
-    # included: the shutdown's zero, at the mission's end
+    # included: the shutdown's zero at the mission's end (setpoints_at_stop_<id>)
     for vid, c in zip((1, 2, 3), daemons):
         sp = acc["setpoints"][str(vid)]
-        rec = recording[f"setpoints_{vid}"]
+        rec, at_stop = recording[f"setpoints_{vid}"], recording[f"setpoints_at_stop_{vid}"]
         in_tlog = sum(1 for r in read_tlog(out / f"vehicle{vid}.tlog")
                       if r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
         assert c["mavlink.setpoints_sent"] == sp["sent"] == sp["read"] == sp["forwarded"] == \
             sp["vehicle_received"] == sp["vehicle_accepted"] == sp["recorded"] == \
-            rec.shape[0] == in_tlog > 250, sp
+            rec.shape[0] + at_stop.shape[0] == in_tlog > 250, sp
         assert sp["dropped_closed"] == sp["dropped_link_lost"] == sp["send_failed"] == 0
         # no datagram lost from the tap to the autopilot (the rule's precondition)
         assert sp["datagrams_lost_to_vehicle"] == 0, sp
-        assert np.all(rec[-1, 1:] == 0.0) and \
-            abs(rec[-1, 0] - recording["t_handover"] - 15.0) < 1e-6, rec[-3:]
+        assert sp["recorded_at_stop"] == at_stop.shape[0] == 1 and np.all(at_stop[0, 1:] == 0)
+        assert abs(at_stop[0, 0] - recording["t_handover"] - 15.0) < 1e-6, at_stop
 
 
 def _daemon_differences(out_a, out_b) -> dict:
