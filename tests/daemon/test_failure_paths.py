@@ -180,15 +180,23 @@ def test_late_solves_are_discarded_and_the_vehicle_hovers(rig):
     assert all(np.all(setpoint_frd(s) == 0) for s in veh.setpoints)
 
 
-def test_failed_solves_keep_the_last_plan_while_valid_then_brake_hold_and_stop(rig):
+def flying_with(rig, planner_class, name):
+    """Vehicle 2 flying its first plan from ``planner_class`` (a LocalPlanner with a
+    fault switch), beside a scripted leader; returns (vehicle, leader, observer, planner,
+    daemon)."""
     veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
-    leader = FakeLeader(rig.bus("fail", 1))
-    observer = rig.bus("fail")
+    leader = FakeLeader(rig.bus(name, 1))
+    observer = rig.bus(name)
     cfg = config()
-    planner = InjectedFailures(cfg.planner.planner_config(), Role.FOLLOWER, 1,
-                               cfg.planner.objective_enum)
-    d = rig.daemon(2, cfg, veh, "fail", planner=planner)
+    planner = planner_class(cfg.planner.planner_config(), Role.FOLLOWER, 1,
+                            cfg.planner.objective_enum)
+    d = rig.daemon(2, cfg, veh, name, planner=planner)
     assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0)
+    return veh, leader, observer, planner, d
+
+
+def test_failed_solves_keep_the_last_plan_while_valid_then_brake_hold_and_stop(rig):
+    veh, leader, observer, planner, d = flying_with(rig, InjectedFailures, "fail")
     assert observer.wait_until(lambda: observer.latest_plan(2) is not None, WAIT_S)
     planner.failing = True     # from now on every solve fails (fault injection)
     # a solve started before the switch may still succeed (replans are on the grid k T_r,
@@ -237,14 +245,7 @@ class InjectedBraking(LocalPlanner):
 
 
 def test_a_braking_plan_from_a_failed_solve_is_flown_and_published(rig):
-    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
-    leader = FakeLeader(rig.bus("brk", 1))
-    observer = rig.bus("brk")
-    cfg = config()
-    planner = InjectedBraking(cfg.planner.planner_config(), Role.FOLLOWER, 1,
-                              cfg.planner.objective_enum)
-    d = rig.daemon(2, cfg, veh, "brk", planner=planner)
-    assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0)
+    veh, leader, observer, planner, d = flying_with(rig, InjectedBraking, "brk")
     planner.braking = True
     assert wait(lambda: (leader.twist() or True)
                 and d.counters().get("solve.braking_plan", 0) >= 1, 30.0), d.counters()
