@@ -96,8 +96,9 @@ class RunConfig:
     realtime: bool = False
     out_dir: str = "out/sitl"
     configuration: int = 0           # initial configuration of sim.experiment
-    takeoff_alt_m: float = 5.0       # hover height before the hand-over (the planner has no
-                                     # altitude floor: it commands up to 0.8 m/s down)
+    takeoff_alt_m: float = 5.0       # hover height before the hand-over (plans command up to
+                                     # 0.8 m/s down; the daemon's altitude floor, 0.5 m above
+                                     # home by default, stops a descent: planner.safety)
     speed: float | None = None       # lockstep: at most this x real time (None: as fast as
                                      # the daemons acknowledge their ticks)
     clock_period_s: float = 0.05     # = the daemons' EKF period Ts
