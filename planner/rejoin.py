@@ -18,17 +18,24 @@ squares problem in the state at the window's start:
 * the dynamics are affine in ``1p_i(t_0)`` for a given yaw, and every rotation is about z,
   so ``1p_i(t_k) = M_k 1p_i(t_0) + R_z(1psi_i(t_0)) e_k - f_k`` with ``M_k, e_k, f_k``
   computed once from the inputs (:class:`WindowModel`);
-* multi-start (directions on the leader-range sphere x yaws), every local minimum kept
-  whose Laplace weight ``exp(-cost / 2) sqrt(det P)`` is not negligible, and the result is
-  the moment-matched Gaussian of those modes (mean, covariance within + between), so an
-  ambiguity (a mirror image, a yaw the motion did not reveal) shows in ``P`` instead of being
-  resolved by chance;
-* the covariance at the window's end is the Gauss-Newton one, mapped through the window's
+* multi-start least squares (directions on the leader-range sphere x yaws) for the local
+  minima, then the posterior's mean and covariance by adaptive importance sampling (the
+  anchors' errors integrated out exactly for ranges linearised in them): the proposal is
+  Student-t components at the minima *and* a shell over the whole range sphere of the
+  first range, then kernels at resampled points with their local Gauss-Newton covariance,
+  the rounds pooled.  An ambiguity (a mirror image, a ring about the leader's path, a yaw
+  the motion did not reveal) shows in ``P`` instead of being resolved by chance.  Why the
+  shell: with the leader as the only anchor, moving in one horizontal plane, the problem is
+  symmetric in z; its z = 0 plane is a critical point where the least squares stop (the
+  gradient across it is zero) with a small Gauss-Newton covariance, and a sampler started
+  there did not leave it (NEES up to 5700 in 3 dof, 40 % of weak windows above the 99 %
+  point of chi2(3); ``tests/unit/test_rejoin.py``);
+* the moments at the window's end are those of the samples mapped through the window's
   dynamics, plus the process noise of the window's steps.
 
 While the vehicle hovers the ranges say nothing about its yaw (it enters only through the
-own body velocity): the fix then reports ``P[3, 3] = pi^2 / 3`` (``yaw_observed`` False),
-and the EKF's batch re-solves (with their yaw restarts) find the yaw once the vehicle moves.
+own body velocity): the fix then reports ``P[3, 3] = pi^2 / 3`` (``yaw_observed`` False);
+the daemon then flies a probe and fixes again from the whole window (docs/daemon.md).
 
 numpy and scipy only (no I/O): the daemon (``planner.daemon``) collects the window.
 """
@@ -39,38 +46,163 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_triangular
 from scipy.optimize import least_squares
+from scipy.special import gammaln
 
 from planner.estimation import ZohGroupStep
 from planner.model import wrap_angle
 
 _T_DOF = 4.0
-_STRETCH = 2.0
+#: importance sampling of the fix's posterior (fix_from_ranges): samples per round, rounds,
+#: the effective sample size share that ends the rounds, the proposal's parts
+_IS_ROUNDS = 5
+_ESS_TARGET = 0.1
+_CHUNK = 1000
+_SHELL_SHARE = 0.5          # first round: half the samples on the range shell
+_DEFENSIVE_SHARE = 0.1      # later rounds: the shell and the modes keep this share each
+_MODE_INFLATION = 4.0       # the modes' Gauss-Newton covariances, widened (x4 in variance)
+_KERNEL_INFLATION = 2.0     # each kernel's local covariance, widened
+#: the shell's radial spread: this many standard deviations of the mean of the first ranges,
+#: plus the slack of their spread in time (4 steps of up to ~1 m/s relative speed)
+_SHELL_SIGMAS = 4.0
+_SHELL_SLACK_M = 0.25
+#: fix_yaw_from_probe: extra least-squares starts at +-_PROBE_START_SIGMAS along each axis of
+#: the position prior wider than _PROBE_WIDE_SIGMA_M; minima closer than _PROBE_SAME_MODE_M
+#: are one
+_PROBE_START_SIGMAS = 1.5
+_PROBE_WIDE_SIGMA_M = 0.3
+_PROBE_SAME_MODE_M = 0.1
 
 
-def _t_mixture(rng, comps, n):
-    """n samples of an equal-weight mixture of multivariate Student-t (dof 4) with the
-    given (mean, scale matrix) components, and the log density of the mixture at each."""
-    d = len(comps[0][0])
-    chols = [np.linalg.cholesky(0.5 * (C + C.T) + 1e-12 * np.eye(d)) for _, C in comps]
-    which = rng.integers(len(comps), size=n)
-    zs = rng.standard_normal((n, d))
-    g = rng.chisquare(_T_DOF, size=n) / _T_DOF
-    out = np.empty((n, d))
-    for i, ((mu, _), L) in enumerate(zip(comps, chols)):
-        m = which == i
-        out[m] = mu + (zs[m] @ L.T) / np.sqrt(g[m])[:, None]
-    logs = []
-    from scipy.special import gammaln
-    const = gammaln(0.5 * (_T_DOF + d)) - gammaln(0.5 * _T_DOF) - 0.5 * d * math.log(_T_DOF * math.pi)
-    for (mu, _), L in zip(comps, chols):
-        y = solve_triangular(L, (out - mu).T, lower=True)
-        q = np.sum(y * y, axis=0)
-        logs.append(const - np.sum(np.log(np.diag(L))) - 0.5 * (_T_DOF + d) * np.log1p(q / _T_DOF))
+@dataclass(frozen=True)
+class _TComp:
+    """A multivariate Student-t (dof _T_DOF) component of a proposal over x(t_0) (its first
+    3 or all 4 coordinates), with its share; its density on the circle of the yaw (index 3)
+    is the sum over the windings -1, 0, 1 (:func:`_log_mixture`)."""
+
+    mu: np.ndarray
+    C: np.ndarray
+    share: float
+
+    def chol(self):
+        d = len(self.mu)
+        return np.linalg.cholesky(0.5 * (self.C + self.C.T) + 1e-10 * np.eye(d))
+
+    def sample(self, rng, n):
+        z = rng.standard_normal((n, len(self.mu))) @ self.chol().T
+        g = rng.chisquare(_T_DOF, size=n) / _T_DOF
+        return self.mu + z / np.sqrt(g)[:, None]
+
+
+@dataclass(frozen=True)
+class _Shell:
+    """A proposal over x(t_0) covering the whole range sphere at grid index ``k0``: the
+    yaw uniform on the circle about ``yaw_guess``, the direction from ``centre`` uniform, the
+    radius N(``radius``, ``sigma_m``^2); positions at k0 are mapped to t_0 by the window's
+    dynamics (a rotation: unit Jacobian)."""
+
+    model: "WindowModel"
+    centre: np.ndarray
+    radius: float
+    sigma_m: float
+    k0: int
+    yaw_guess: float
+    dims: int = 4          # 3: the yaw is held at yaw_guess (a hovering vehicle: it moves nothing)
+    share: float = 1.0
+
+    def weighted(self, share):
+        return _Shell(self.model, self.centre, self.radius, self.sigma_m, self.k0,
+                      self.yaw_guess, self.dims, share)
+
+    def _shift(self, yaw):
+        m = self.model
+        e, f = m.e[self.k0], m.f[self.k0]
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.stack([c * e[0] - s * e[1], s * e[0] + c * e[1],
+                         np.full(len(yaw), e[2])], axis=1) - f
+
+    def sample(self, rng, n):
+        yaw = self.yaw_guess + (rng.uniform(-math.pi, math.pi, n) if self.dims == 4
+                                else np.zeros(n))
+        u = rng.standard_normal((n, 3))
+        u /= np.linalg.norm(u, axis=1)[:, None]
+        rad = np.abs(self.radius + self.sigma_m * rng.standard_normal(n))
+        p_k0 = self.centre + rad[:, None] * u
+        p0 = (p_k0 - self._shift(yaw)) @ self.model.M[self.k0]     # M^T (p - shift)
+        return np.column_stack([p0, yaw])[:, :self.dims]
+
+    def log_pdf(self, x):
+        yaw = x[:, 3] if self.dims == 4 else np.full(len(x), self.yaw_guess)
+        p_k0 = x[:, :3] @ self.model.M[self.k0].T + self._shift(yaw)
+        rad = np.maximum(np.linalg.norm(p_k0 - self.centre, axis=1), 1e-6)
+        # the radius folded at 0 (|N|): negligible for a radius well above sigma
+        lr = -0.5 * ((rad - self.radius) / self.sigma_m) ** 2 - \
+            math.log(self.sigma_m * math.sqrt(2 * math.pi))
+        return lr - np.log(4 * math.pi * rad ** 2) - (math.log(2 * math.pi) if self.dims == 4
+                                                      else 0.0)
+
+
+def _sample_mixture(rng, comps, n):
+    """n samples of the mixture ``comps`` (each with ``share``, ``sample``)."""
+    shares = np.array([c.share for c in comps], float)
+    counts = rng.multinomial(n, shares / shares.sum())
+    return np.concatenate([c.sample(rng, k) for c, k in zip(comps, counts) if k > 0])
+
+
+def _log_mixture(comps, x):
+    """Log density of the mixture at each row of ``x`` (all components: the deterministic
+    mixture weights of multiple importance sampling)."""
+    shares = np.array([c.share for c in comps], float)
+    shares = shares / shares.sum()
+    logs = [math.log(s) + c.log_pdf(x) for c, s in zip(comps, shares)
+            if s > 0 and not isinstance(c, _TComp)]
+    ts = [(c, s) for c, s in zip(comps, shares) if s > 0 and isinstance(c, _TComp)]
+    if ts:      # the Student-t components at once: (M, S) quadratic forms
+        d = x.shape[1]
+        mus = np.array([c.mu for c, _ in ts])
+        chols = np.array([c.chol() for c, _ in ts])
+        linv = np.linalg.inv(chols)
+        const = gammaln(0.5 * (_T_DOF + d)) - gammaln(0.5 * _T_DOF) - \
+            0.5 * d * math.log(_T_DOF * math.pi)
+        logdet = np.sum(np.log(np.diagonal(chols, axis1=1, axis2=2)), axis=1)
+        dx = x[None, :, :] - mus[:, None, :]
+        if d == 4:
+            dx[..., 3] = wrap_angle(dx[..., 3])
+        parts = []
+        for wind in ((-1, 0, 1) if d == 4 else (0,)):
+            dxw = dx.copy()
+            if wind:
+                dxw[..., 3] += 2 * math.pi * wind
+            y = np.matmul(dxw, np.transpose(linv, (0, 2, 1)))
+            parts.append(-0.5 * (_T_DOF + d) * np.log1p(np.sum(y * y, axis=2) / _T_DOF))
+        parts = np.array(parts)
+        mxp = parts.max(axis=0)
+        lt = (np.log([s for _, s in ts]) + const - logdet)[:, None] + \
+            mxp + np.log(np.sum(np.exp(parts - mxp), axis=0))
+        logs.extend(lt)
     logs = np.array(logs)
     mx = logs.max(axis=0)
-    return out, mx + np.log(np.mean(np.exp(logs - mx), axis=0))
+    return mx + np.log(np.sum(np.exp(logs - mx), axis=0))
+
+
+def _tempered(w, n_eff):
+    """``w ** beta`` normalised, with the largest beta in [0, 1] whose effective sample size
+    (1 / sum w^2) is at least ``n_eff`` (bisection; beta = 0 is uniform)."""
+    lw = np.log(np.maximum(w, 1e-300))
+
+    def at(beta):
+        v = np.exp(beta * (lw - lw.max()))
+        return v / v.sum()
+    if 1.0 / np.sum(w ** 2) >= n_eff:
+        return w
+    lo, hi = 0.0, 1.0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        if 1.0 / np.sum(at(mid) ** 2) >= n_eff:
+            lo = mid
+        else:
+            hi = mid
+    return at(lo)
 
 
 def _wcov(w, xs, mean):
@@ -238,7 +370,7 @@ def _anchor_chol(rs, anchor: int) -> np.ndarray:
 
 def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: float = 0.0,
                     pos_prior_sigma_m: float = 14.0, max_nfev: int = 60,
-                    n_samples: int = 2000, n_walkers: int = 48, n_steps: int = 120,
+                    n_samples: int = 3000, n_kernels: int = 100,
                     seed: int = 0) -> RangeFix | None:
     """The leader-frame state at the end of the window from its ranges (module docstring).
 
@@ -325,8 +457,8 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
         out -= 0.5 * (wrap_angle(th[:, 3] - yaw_guess) / s_yaw) ** 2
         return out
 
-    def _weights(samples, logq, ref_yaw):
-        lw = log_post(samples) - logq
+    def _weights(samples, logq, ref_yaw, lp_fn):
+        lw = lp_fn(samples) - logq
         lw = np.where(np.isfinite(lw), lw, -np.inf)
         wt = np.exp(lw - lw.max())
         wt /= wt.sum()
@@ -399,10 +531,17 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
     keep = wts > 1e-3
     kept = [m for m, k in zip(modes, keep) if k]
     yaw_free = model.own_path_m < 0.05
-    # the posterior's moments by importance sampling (the Gauss-Newton covariance of a
-    # range problem is over-confident where the posterior is curved: a weakly observed
-    # height, a banana around an anchor): proposal a mixture of Student-t around the modes
-    # (full parameter vector, anchor errors included), then one round around the result
+    # the posterior's moments by adaptive importance sampling.  The Gauss-Newton covariance
+    # at a local minimum is over-confident where the posterior is flat or curved, and a
+    # sampler started at the minima found stays near them: with the leader as the only
+    # anchor over a short window the posterior is a ring about the leader's path, exactly
+    # symmetric in z when everyone flies at one height, and the least squares stop on its
+    # z = 0 critical point (the gradient across it is zero) with a small covariance
+    # (docs/daemon.md, "Restart and rejoin").  So the proposal is defensive: Student-t
+    # components at the modes found *and* a shell over the whole range sphere of the first
+    # range (every direction: any ring, any mirror image), then rounds of Student-t kernels
+    # at points resampled from the last round, each with its local Gauss-Newton covariance
+    # capped by the last round's spread, until the effective sample size is reached.
     rng = np.random.default_rng(seed)
     full = []
     for cost, th, _ in kept:
@@ -411,42 +550,73 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
             full.append((th[:4].copy(), np.linalg.inv(J.T @ J)[:4, :4]))
         except np.linalg.LinAlgError:
             pass
-    # the modes' masses: the Laplace approximation (an importance sampler's weights were
-    # dominated by single tail samples: effective sample sizes of 1-6 measured)
+    # the modes' masses: the Laplace approximation (reported as ``ess``, the effective
+    # number of modes; the moments come from the sampling below)
     lap = np.array([-0.5 * c + 0.5 * np.linalg.slogdet(C)[1]
                     for (c, _, _), (_, C) in zip(kept, full)])
     masses = np.exp(lap - lap.max())
     masses /= masses.sum()
     ess = float(1.0 / np.sum(masses ** 2))
-    parts, part_w = [], []
-    for m in np.flatnonzero(masses > 1e-3 * masses.max()):
-        th_m, C_m = full[m]
-        walkers = th_m + rng.standard_normal((n_walkers, 4)) @ np.linalg.cholesky(C_m).T
-        lp = log_post(walkers)
-        half = n_walkers // 2
-        chain = []
-        for it in range(n_steps):
-            for sl, other in ((slice(0, half), slice(half, None)),
-                              (slice(half, None), slice(0, half))):
-                x_s, x_o = walkers[sl], walkers[other]
-                zz = ((_STRETCH - 1.0) * rng.random(len(x_s)) + 1.0) ** 2 / _STRETCH
-                prop = x_o[rng.integers(len(x_o), size=len(x_s))]
-                cand = prop + zz[:, None] * (x_s - prop)
-                lp_c = log_post(cand)
-                acc = np.log(rng.random(len(x_s))) < \
-                    (walkers.shape[1] - 1) * np.log(zz) + lp_c - lp[sl]
-                x_s[acc] = cand[acc]
-                lp[sl][acc] = lp_c[acc]
-            if it >= n_steps // 3:
-                chain.append(walkers.copy())
-        c = np.concatenate(chain)
-        parts.append(c)
-        part_w.append(np.full(len(c), masses[m] / len(c)))
-    samples = np.concatenate(parts)
-    wts = np.concatenate(part_w)
-    wts /= wts.sum()
-    lp_all = log_post(samples)
-    w_is, x_end_s, x0_s = _weights(samples, lp_all - np.log(wts), ref_yaw=kept[0][1][3])
+    # hovering, the yaw moves nothing: sampled in the position only (its moments below are
+    # the prior's)
+    d = 3 if yaw_free else 4
+    near = [r for r in (lead if lead else rs) if r.k <= k0 + 4]
+    shell = _Shell(model, centre, radius,
+                   _SHELL_SIGMAS * math.sqrt(float(np.mean([r.var_m2 for r in near])) / len(near))
+                   + _SHELL_SLACK_M, k0, yaw_guess, d)
+    mode_comps = [_TComp(mu[:d], _MODE_INFLATION * C[:d, :d], m_)
+                  for (mu, C), m_ in zip(full, masses)]
+
+    def with_share(cs, share):
+        return [_TComp(c.mu, c.C, share * c.share) for c in cs]
+    comps = with_share(mode_comps, 1.0 - _SHELL_SHARE) + [shell.weighted(_SHELL_SHARE)]
+
+    def theta(s):
+        return s if d == 4 else np.column_stack([s, np.full(len(s), yaw_guess)])
+
+    def log_post_chunked(th):
+        return np.concatenate([log_post(th[i:i + _CHUNK]) for i in range(0, len(th), _CHUNK)])
+
+    ref_yaw = kept[0][1][3]
+    pool = []            # every round's samples: each round an unbiased estimate, pooled
+    for rnd in range(_IS_ROUNDS):          # with weights proportional to its effective size
+        s_d = _sample_mixture(rng, comps, n_samples)
+        logq = _log_mixture(comps, s_d)
+        samples = theta(s_d)
+        w_is, x_end_s, x0_s = _weights(samples, logq, ref_yaw, log_post_chunked)
+        ess_r = float(1.0 / np.sum(w_is ** 2))
+        pool.append((ess_r * w_is, x_end_s, x0_s))
+        w_all = np.concatenate([p_[0] for p_ in pool])
+        ess_samples = float(np.sum(w_all) ** 2 / np.sum(w_all ** 2))
+        if ess_samples >= _ESS_TARGET * n_samples or rnd == _IS_ROUNDS - 1:
+            break
+        # the next proposal: kernels at resampled points (systematic resampling), each with
+        # its local Gauss-Newton information plus the round's spread as a prior
+        # the weights tempered (w^beta, beta by bisection) until their effective size is the
+        # kernel count: a few heavy samples must not shrink the next proposal onto them
+        w_t = _tempered(w_is, n_kernels)
+        G = _wcov(w_t, x0_s[:, :d], w_t @ x0_s[:, :d]) + 1e-4 * np.eye(d)
+        G_inv = np.linalg.inv(G)
+        u0 = (rng.random() + np.arange(n_kernels)) / n_kernels
+        idx = np.unique(np.minimum(np.searchsorted(np.cumsum(w_t), u0), len(w_t) - 1))
+        kern = []
+        for i in idx:
+            th_full = np.zeros(n_par)
+            th_full[:4] = samples[i]
+            Jc = jacobian(th_full)
+            try:
+                H = np.linalg.inv(np.linalg.inv(Jc.T @ Jc)[:d, :d])
+                C = np.linalg.inv(H + G_inv)
+            except np.linalg.LinAlgError:
+                C = G
+            kern.append(_TComp(s_d[i], _KERNEL_INFLATION * 0.5 * (C + C.T),
+                               (1.0 - 2 * _DEFENSIVE_SHARE) / len(idx)))
+        comps = kern + with_share(mode_comps, _DEFENSIVE_SHARE) + \
+            [shell.weighted(_DEFENSIVE_SHARE)]
+    w_is = np.concatenate([p_[0] for p_ in pool])
+    w_is /= w_is.sum()
+    x_end_s = np.concatenate([p_[1] for p_ in pool])
+    x0_s = np.concatenate([p_[2] for p_ in pool])
     mean0 = w_is @ x0_s
     P0 = _wcov(w_is, x0_s, mean0)
     ref = float(mean0[3])
@@ -482,7 +652,10 @@ def fix_yaw_from_probe(inputs, dt_s: float, ranges, p_prior, P_prior, *, Q_step=
     position and the anchors' errors are the weighted least squares solution (the problem is
     nearly linear in them given the yaw and the prior), with its Gauss-Newton covariance.
     The result is the mixture's moments (yaw unwrapped about its circular mean), at the
-    window's end.
+    window's end.  For each yaw the least squares start at the prior's mean and at +-1.5
+    sigma along each prior axis wider than 0.3 m: a prior spanning a mirror pair has a
+    minimum on each side.  (The daemon now fixes the whole window, hover and probe, with
+    :func:`fix_from_ranges` instead.)
     """
     model = WindowModel(inputs, dt_s)
     rs = _usable_ranges(ranges, model.K)
@@ -535,25 +708,38 @@ def fix_yaw_from_probe(inputs, dt_s: float, ranges, p_prior, P_prior, *, Q_step=
 
     yaws = -math.pi + (np.arange(n_yaw) + 0.5) * (2 * math.pi / n_yaw)
     pts, covs, logw = [], [], []
-    th0 = np.zeros(n_par)
-    th0[:3] = p_prior
+    # starts: the prior's mean, and +-1.5 sigma along each of its wide axes: a prior that
+    # spans a mirror pair (an honest hover fix at one height: z = 0 +- |z|) has a local
+    # minimum on each side, and one start would find only the side it began on
+    lam, vec = np.linalg.eigh(P_prior)
+    starts = [p_prior] + [p_prior + sgn * _PROBE_START_SIGMAS * math.sqrt(l_) * v_
+                          for l_, v_ in zip(lam, vec.T) if math.sqrt(l_) > _PROBE_WIDE_SIGMA_M
+                          for sgn in (-1.0, 1.0)]
     for yaw in yaws:
         res, jac = make(float(yaw))
-        try:
-            sol = least_squares(res, th0, jac=jac, method="lm", max_nfev=max_nfev * n_par)
-        except (ValueError, np.linalg.LinAlgError):
-            continue
-        J = sol.jac
-        try:
-            C = np.linalg.inv(J.T @ J)[:3, :3]
-        except np.linalg.LinAlgError:
-            continue
-        sign, logdet = np.linalg.slogdet(C)
-        if sign <= 0 or not np.all(np.isfinite(sol.x)):
-            continue
-        pts.append(np.array([*sol.x[:3], yaw]))
-        covs.append(0.5 * (C + C.T))
-        logw.append(-sol.cost + 0.5 * logdet)        # sol.cost = half the squared sum
+        found = []
+        for p_start in starts:
+            th0 = np.zeros(n_par)
+            th0[:3] = p_start
+            try:
+                sol = least_squares(res, th0, jac=jac, method="lm", max_nfev=max_nfev * n_par)
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            if not np.all(np.isfinite(sol.x)) or \
+                    any(np.linalg.norm(sol.x[:3] - f_) < _PROBE_SAME_MODE_M for f_ in found):
+                continue
+            J = sol.jac
+            try:
+                C = np.linalg.inv(J.T @ J)[:3, :3]
+            except np.linalg.LinAlgError:
+                continue
+            sign, logdet = np.linalg.slogdet(C)
+            if sign <= 0:
+                continue
+            found.append(sol.x[:3].copy())
+            pts.append(np.array([*sol.x[:3], yaw]))
+            covs.append(0.5 * (C + C.T))
+            logw.append(-sol.cost + 0.5 * logdet)        # sol.cost = half the squared sum
     if not pts:
         return None
     logw = np.array(logw)

@@ -23,6 +23,7 @@ DT = 0.05
 K = 40                     # a 2 s window
 R_VAR = 0.03               # the SITL radio's range variance, m^2
 P_J = np.diag([0.02, 0.02, 0.03])   # the neighbour's broadcast covariance (converged EKF)
+WEAK_R_VAR = 0.015         # the daemon tests' radio (sigma 0.12 m; DW1000 class: ~0.1 m)
 
 
 def simulate(rng, *, own_moves=True, z_spread=True, K=K, n=3, probe=False):
@@ -224,3 +225,83 @@ def test_no_usable_range_gives_none_and_nan_never_enters():
     assert fix_from_ranges(inputs, DT, bad) is None
     with pytest.raises(ValueError):
         fix_from_ranges(np.full((K, 2, 4), np.nan), DT, [WindowRange(3, 3.0, R_VAR, 0)])
+
+
+def weak_geometry(rng, *, second_anchor: bool, K=K):
+    """A random weak geometry (world poses (K+1, 3, 4), body twists (K, 3, 4)): the leader
+    flies an arc at one height (0.2-0.8 m/s, turning at -0.4..0.4 rad/s, from a random
+    heading), follower i hovers 2.5-6 m away at a height -1.5..1.5 m from the leader's
+    (the ranges to the leader alone are the same for i's mirror image about the leader's
+    plane, and over a 2 s arc nearly the same along a ring about its path); with
+    ``second_anchor``, follower j hovers 3-5 m from the leader within 0.3 m of its height
+    (nearly coplanar: it barely breaks the mirror)."""
+    v, w = rng.uniform(0.2, 0.8), rng.uniform(-0.4, 0.4)
+    poses = np.zeros((K + 1, 3, 4))
+    poses[0, 0] = [0.0, 0.0, 5.0, rng.uniform(-math.pi, math.pi)]
+    for a, (lo, hi), dz in ((1, (2.5, 6.0), rng.uniform(-1.5, 1.5)),
+                            (2, (3.0, 5.0), rng.uniform(-0.3, 0.3))):
+        r, az = rng.uniform(lo, hi), rng.uniform(-math.pi, math.pi)
+        poses[0, a] = [r * math.cos(az), r * math.sin(az), 5.0 + dz, rng.uniform(-math.pi, math.pi)]
+    tw = np.zeros((K, 3, 4))
+    tw[:, 0] = [v, 0.0, 0.0, w]
+    n_sub = 200
+    h = DT / n_sub
+    for k in range(K):            # Euler substeps (not the module's ZOH formulas)
+        p = poses[k].copy()
+        for _ in range(n_sub):
+            c, s = math.cos(p[0, 3]), math.sin(p[0, 3])
+            p[0, 0] += h * c * v
+            p[0, 1] += h * s * v
+            p[0, 3] += h * w
+        poses[k + 1] = p
+    return poses, tw
+
+
+def weak_ranges(rng, poses, tw, *, anchors, var_m2=WEAK_R_VAR):
+    """The module's inputs for :func:`weak_geometry`: both directions of every pair at every
+    step (20 Hz each, as the daemon tests' radio), j's broadcast position off by an error
+    drawn from P_J (constant over the window)."""
+    inputs = np.stack([tw[:, 0], tw[:, 1]], axis=1)
+    bias = {a: rng.multivariate_normal(np.zeros(3), P_J) for a in anchors}
+    out = []
+    for k in range(K + 1):
+        for a in anchors:
+            d = float(np.linalg.norm(poses[k, 1, :3] - poses[k, a, :3]))
+            for _ in range(2):
+                z = d + rng.normal(0.0, math.sqrt(var_m2))
+                if a == 0:
+                    out.append(WindowRange(k, z, var_m2, 0))
+                else:
+                    pos = leader_frame(poses[k, 0], poses[k, a])[:3] + bias[a]
+                    out.append(WindowRange(k, z, var_m2, a, pos, P_J))
+    return inputs, out
+
+
+def test_weak_geometries_the_fix_covariance_holds_its_error_nees_coverage():
+    """NEES coverage over 20 seeded weak windows (2 s, the vehicle hovering, 3 dof): 14 with
+    the leader as the only anchor, 6 with a second, nearly coplanar one.
+
+    If the fix's covariance is its posterior's, each NEES exceeds the 99 % point of chi2(3)
+    with probability ~1 %, so the count above it is ~Binomial(20, 0.01): P(count >= 3) =
+    0.1 %, and the test allows 2.  The code before this test was over-confident there (the
+    least squares stopped on the z = 0 critical point of the mirror pair, the sampler did
+    not leave it): 6 of these 20 windows above the point, NEES up to 22 000 (5 of 20 with
+    another seed, 12 of 30 in a wider study); at a rate of 25 % P(count <= 2) = 9 %, at 30 %
+    3.5 %.  Measured now: 0 of 20, mean 2.83 (another seed: 0, 2.20).  And the covariance is
+    not uselessly wide: the mean NEES is at least the 0.5 % point of chi2(60) / 20 = 1.78
+    (the mean of a posterior's NEES is its dimension, d = 3, whatever its shape)."""
+    rng = np.random.default_rng(20)
+    n, d = 20, 3
+    vals = []
+    for m in range(n):
+        second = m >= 14
+        poses, tw = weak_geometry(rng, second_anchor=second)
+        inputs, rs = weak_ranges(rng, poses, tw, anchors=(0, 2) if second else (0,))
+        fix = fix_from_ranges(inputs, DT, rs, seed=m)
+        true = leader_frame(poses[K, 0], poses[K, 1])
+        err = fix.x[:3] - true[:3]
+        vals.append(float(err @ np.linalg.solve(fix.P[:3, :3], err)))
+    vals = np.array(vals)
+    above = int(np.sum(vals > chi2.ppf(0.99, d)))
+    assert above <= 2, (above, np.round(vals, 1))
+    assert np.mean(vals) >= chi2.ppf(0.005, n * d) / n, (np.mean(vals), np.round(vals, 1))
