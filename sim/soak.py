@@ -4,7 +4,7 @@ The run is ``cg-sim run`` (:class:`sim.runner.SitlRun`, the same world, autopilo
 radio, clock and ``cg-planner run`` daemons) with two differences:
 
 * the daemons plan on a **receding horizon** (``--horizon``, default 15 s, the paper's
-  tf) replanned every T_r = 1 s to the end of the mission, instead of the paper's single
+  tf) replanned every T_r (``--replan-period``, default 1 s) to the end of the mission, instead of the paper's single
   fixed final time (a 600 s fixed tf would be one plan stretched over ten minutes);
   ``--horizon fixed`` keeps the paper's;
 * a :class:`sim.resources.ResourceSampler` samples every daemon and the runner itself
@@ -222,6 +222,9 @@ def register(subparsers) -> None:
     p.add_argument("--horizon", default="15",
                    help="receding planning horizon in s (default 15), or 'fixed' for the "
                         "paper's fixed final time tf = --duration")
+    p.add_argument("--replan-period", type=positive_float, default=RunConfig.replan_period_s,
+                   help="T_r: seconds between replans (default %(default)s; the paper's "
+                        "experiments in docs/results.md replan every 3 s)")
     p.add_argument("--takeoff-alt", type=positive_float, default=5.0,
                    help="hover height before the hand-over, m (default 5)")
     p.add_argument("--metric", choices=("same", "trace"), default="same")
@@ -283,7 +286,8 @@ def _main(args) -> int:
     cfg = RunConfig(n_robots=args.robots, duration_s=args.duration, metric=args.metric,
                     seed=args.seed, out_dir=args.out, takeoff_alt_m=args.takeoff_alt,
                     daemon_log_level=str(args.daemon_log_level).upper(),
-                    faults=tuple(args.fault), stall_timeout_s=args.stall_timeout, **horizon)
+                    faults=tuple(args.fault), stall_timeout_s=args.stall_timeout,
+                    replan_period_s=args.replan_period, **horizon)
     sys.stderr.write(f"cg-sim soak: {cfg.n_robots} vehicles, {cfg.duration_s:g} s, "
                      f"{len(cfg.faults)} faults, samples every {args.sample_period:g} s, "
                      f"output in {cfg.out_dir}\n")
