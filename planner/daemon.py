@@ -41,7 +41,7 @@ from planner.optimize import (LocalPlanner, NeighbourInfo, PlanResult, Role, cle
                               position_sigma_m)
 from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, Status, TickAck,
                                 WireError, is_fresh)
-from planner.rejoin import WindowRange, fix_from_ranges, fix_yaw_from_probe
+from planner.rejoin import WindowRange, fix_from_ranges
 from planner.ports import (AckedStep, Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort,
                            VehicleTelemetry)
 from planner.safety import RangeGuard, RangeGuardMonitor
@@ -77,15 +77,18 @@ JOIN_MIN_WINDOW_S = 2.0
 JOIN_MAX_WINDOW_S = 8.0
 JOIN_RETRY_S = 1.0
 JOIN_MAX_SIGMA_M = 1.0
-#: a hovering vehicle's yaw is not observable from ranges: once the position is fixed, the
+#: a hovering vehicle's yaw is not observable from ranges: after the first hover fix, the
 #: joining daemon flies a short probe in its body frame, JOIN_PROBE_SPEED_M_S forward for
 #: half of JOIN_PROBE_S, back for the other half (rate-limited; the range guard applies),
 #: and fixes position and yaw from the whole window
-#: the hover fix's position covariance is inflated by this as the probe fix's prior (the
-#: hover fix from two anchors can be over-confident: docs/daemon.md, "Not done")
-JOIN_PRIOR_INFLATION = 4.0
 JOIN_PROBE_S = 3.0
 JOIN_PROBE_SPEED_M_S = 0.5
+#: the probe also climbs at this speed in its first half and descends in its second (back to
+#: its height): with everyone near one height the ranges cannot tell z from -z (the mirror
+#: image about the neighbours' plane), and the own height change can
+JOIN_PROBE_CLIMB_M_S = 0.3
+#: samples of the own and leader twists kept (at the loop's 20 Hz: 10 s)
+_INPUT_HIST_LEN = 200
 #: commands after a (re)join or a re-engagement change by at most this per second
 #: (linear m/s^2, yaw rad/s^2): the first setpoints continue from the vehicle's velocity
 SLEW_ACCEL_M_S2 = 1.0
@@ -314,8 +317,10 @@ class Daemon:
         self.plan_publications: list[tuple[int, float]] = []  # (seq, t) of own plans
         self.plan_uses: list[tuple[int, int, float, float]] = []  # (nbr, seq, seen, used)
         self._plan_used: dict[int, int] = {}
-        self._own_hist: collections.deque = collections.deque(maxlen=64)    # (t, u own)
-        self._twist_hist: collections.deque = collections.deque(maxlen=64)  # (t, u leader)
+        # (t, u own) and (t, u leader), sampled by the loop (tick): 10 s at 20 Hz, enough for a
+        # join window to catch up after the EKF thread was busy with a fix for seconds
+        self._own_hist: collections.deque = collections.deque(maxlen=_INPUT_HIST_LEN)
+        self._twist_hist: collections.deque = collections.deque(maxlen=_INPUT_HIST_LEN)
         self._last_twist_t = -math.inf
         self._state_hist: dict[int, collections.deque] = {}
         self._rng = np.random.default_rng(config.planner.seed + vehicle_id)
@@ -674,8 +679,6 @@ class Daemon:
                 now = self.clock.now_s()
                 tel = self.link.telemetry()
                 u_own = self._own_twist(tel)
-                age = tel.velocity_age_s if math.isfinite(tel.velocity_age_s) else 0.0
-                self._own_hist.append((now - age, u_own))
                 self._estimate(now, u_own)
             except Exception:
                 log.exception("estimation step failed")
@@ -760,8 +763,13 @@ class Daemon:
         tel = self.link.telemetry()
         u_own = self._own_twist(tel)
         t_sample = now - (tel.velocity_age_s if math.isfinite(tel.velocity_age_s) else 0.0)
-        if not self._ekf_threaded:
+        # the inputs' history is sampled here, at the loop's rate, in either mode: the EKF
+        # thread can be busy for seconds (a rejoin fix), and a join window that catches up
+        # afterwards needs the own and leader twists of that time (docs/daemon.md)
+        if not self._own_hist or t_sample > self._own_hist[-1][0]:
             self._own_hist.append((min(t_sample, now), u_own))
+        if not self.is_leader:
+            self._record_twist()
         if self._t_first is None:
             self._t_first = now
         if self._join_state == "undecided":
@@ -826,7 +834,7 @@ class Daemon:
         """The sample in force at ``t_s`` (the latest one not after it; else the earliest
         one), if it is within ``max_age_s`` of ``t_s``."""
         best = None
-        for t, u in hist:
+        for t, u in list(hist):     # a snapshot: the loop appends while the EKF thread reads
             if t <= t_s + 1e-9:
                 best = (t, u)
             elif best is None:
@@ -1010,6 +1018,14 @@ class Daemon:
         r_var = float(self._est_cfg.r_m2)
         for _ in range(steps):
             mid = w["t"] + 0.5 * ts
+            if self._input_at(self._twist_hist, mid, self.config.safety.neighbour_timeout_s) is None:
+                # the leader's motion over this step is unknown (no twist within the
+                # neighbour timeout: zero would be used): a fix through it would be wrong
+                # with a covariance that does not know it, so the window starts again
+                self._counters["join.window_input_gaps"] += 1
+                self._join_win = None
+                self._join_probe_t0 = None
+                return
             u_i = self._input_at(self._own_hist, mid, self.config.safety.telemetry_max_age_s)
             w["inputs"].append(np.stack([self._twist_for(mid, est), u_own if u_i is None else u_i]))
             w["t"] += ts
@@ -1045,18 +1061,10 @@ class Daemon:
         w["next_try"] = w["t"] + JOIN_RETRY_S
         self._counters["join.attempts"] += 1
         try:
-            if w.get("probed"):
-                # the probe's part of the window, with the hover fix as the position prior
-                k0, hover = w["k_probe"], w["hover_fix"]
-                fix = fix_yaw_from_probe(
-                    np.asarray(w["inputs"][k0:]), ts,
-                    [WindowRange(r.k - k0, r.range_m, r.var_m2, r.anchor, r.anchor_pos,
-                                 r.anchor_cov) for r in w["ranges"] if r.k >= k0],
-                    hover.x[:3], JOIN_PRIOR_INFLATION * hover.P[:3, :3],
-                    Q_step=self._est_cfg.q_robot(ts))
-            else:
-                fix = fix_from_ranges(np.asarray(w["inputs"]), ts, w["ranges"],
-                                      Q_step=self._est_cfg.q_robot(ts), seed=self.vehicle_id)
+            # the whole window: the hover and, once flown, the probe (its own motion shows
+            # the yaw, its climb the side of the neighbours' plane)
+            fix = fix_from_ranges(np.asarray(w["inputs"]), ts, w["ranges"],
+                                  Q_step=self._est_cfg.q_robot(ts), seed=self.vehicle_id)
         except (ValueError, np.linalg.LinAlgError):
             log.exception("join: fix from ranges failed")
             fix = None
@@ -1067,17 +1075,21 @@ class Daemon:
                 self._join_win = None
                 self._join_probe_t0 = None
             return
-        if fix.pos_sigma_max_m > JOIN_MAX_SIGMA_M and not longest:
-            return
-        if not fix.yaw_observed and not w.get("probed") and not longest:
-            # the position is fixed, the yaw is not: the probe, then a fix from it all
+        if not fix.yaw_observed and not w.get("probed"):
+            # the ranges of the hover are usable, the yaw is not observed: the probe, then a
+            # fix from the whole window (the hover's position sigma is not waited for: with
+            # everyone near one height it stays above JOIN_MAX_SIGMA_M, the mirror pair)
             w["probed"] = True
-            w["k_probe"], w["hover_fix"] = len(w["inputs"]), fix
-            self._join_probe_t0 = now
-            w["next_try"] = w["t"] + JOIN_PROBE_S + 0.5
+            # the probe starts now, after the fix's computation (not at this step's start):
+            # the window is tried once it holds the whole probe
+            t_probe = self.clock.now_s()
+            self._join_probe_t0 = t_probe
+            w["next_try"] = max(w["t"], t_probe - self.config.estimation.lag) + JOIN_PROBE_S + 0.5
             self._counters["join.probes"] += 1
-            log.info("join: position fixed (sigma %.2f m), yaw unobserved: probing",
+            log.info("join: hover fix (sigma %.2f m), yaw unobserved: probing",
                      fix.pos_sigma_max_m)
+            return
+        if fix.pos_sigma_max_m > JOIN_MAX_SIGMA_M and not longest:
             return
         self.join_fix = fix
         self.ekf = DecentralizedEKF(self.index, fix.x, fix.P, self._est_cfg, t0_s=w["t"])
@@ -1388,7 +1400,8 @@ class Daemon:
             if t0 is not None and now < t0 + JOIN_PROBE_S and not self._guard_brake:
                 sign = 1.0 if now < t0 + 0.5 * JOIN_PROBE_S else -1.0
                 self._counters["join.probe_ticks"] += 1
-                self._send(np.array([sign * JOIN_PROBE_SPEED_M_S, 0.0, 0.0, 0.0]), now)
+                self._send(np.array([sign * JOIN_PROBE_SPEED_M_S, 0.0,
+                                     sign * JOIN_PROBE_CLIMB_M_S, 0.0]), now)
             else:
                 self._counters["join.hover_ticks"] += 1
                 self._send(zero, now, slew=not self._guard_brake)

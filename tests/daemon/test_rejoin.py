@@ -15,7 +15,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 from scipy.stats import chi2
 
 from planner.daemon import (JOIN_MAX_SIGMA_M, JOIN_MAX_WINDOW_S, JOIN_PROBE_S,
@@ -24,9 +23,12 @@ from planner.peers import LeaderTwist, Mode, Plan, State
 from tests.daemon.helpers import ScriptedRadio, TrackingVehicle, leader_frame
 from tests.daemon.test_failure_paths import config, setpoint_frd, wait
 
-POSES = {1: (0.0, 0.0, 0.0, 0.0), 2: (-2.5, 3.5, 0.5, 0.5), 3: (3.5, -1.5, -0.8, 0.3)}
-# the leader flies a circle of radius 2 m about (0, 2): vehicle 3 stays 2.95-6.95 m from it
-# (within Du = 7 m, above the range guard's 2.2 m while it hovers)
+POSES = {1: (0.0, 0.0, 0.0, 0.0), 2: (-2.5, 3.5, 0.5, 0.5), 3: (3.5, -1.0, -0.8, 0.3)}
+# the leader flies a circle of radius 2 m about (0, 2) at z = 0: vehicle 3 stays 2.7-6.7 m
+# from it (within Du = 7 m, above the range guard's 2.2 m while it hovers), and 7.6 m from
+# follower 2 (beyond Du: no range to it).  The weak geometry of a rejoin: the leader is the
+# only anchor and moves in one horizontal plane, so the ranges cannot tell vehicle 3's
+# z = -0.8 from its mirror image z = +0.8 until its own probe climbs
 LEADER_TWIST = (0.3, 0.0, 0.0, 0.15)
 P2 = np.diag([0.01, 0.01, 0.02, 0.005])  # follower 2's (converged) broadcast covariance
 
@@ -99,7 +101,7 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     nees = float(err @ np.linalg.solve(fix.P[:3, :3], err))
     assert fix.pos_sigma_max_m <= JOIN_MAX_SIGMA_M or fix.n_ranges > 0
     # a hovering vehicle's yaw is unobservable from ranges: the daemon flew its probe
-    # (0.5 m/s forward, then back); the fix's yaw error is inside its own sigma (3.5 sigma:
+    # (0.5 m/s forward and 0.3 m/s up, then back and down); the fix's yaw error is inside its own sigma (3.5 sigma:
     # the grid posterior is not Gaussian; measured 1.5 rad error with sigma 1.4 rad, the
     # probe in this weak geometry having said little)
     assert d.counters().get("join.probes", 0) == 1, d.counters()
@@ -140,10 +142,9 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     assert d.counters().get("slew.limited_ticks", 0) > 0
     print(f"fix after {t_fix:.1f} s: error {np.linalg.norm(err):.2f} m, nees {nees:.2f}, "
           f"sigma_max {fix.pos_sigma_max_m:.2f} m, {fix.n_ranges} ranges, {fix.n_modes} modes")
-    # the fix's covariance holds its error (99.9 % of chi2(3)).  Known to fail in about half
-    # of the runs (NEES 24-7000, at load 3-13 alike): z off by 0.8-1.5 m, the estimate near
-    # z = 0, with a small covariance; cause not established (docs/daemon.md, "Not done").
-    # Reported as XFAIL with the figures, not hidden; every other assertion is strict.
-    if nees >= chi2.ppf(0.999, 3):
-        pytest.xfail(f"rejoin fix over-confident: NEES {nees:.1f}, error {err}, "
-                     f"sigma_max {fix.pos_sigma_max_m:.2f} m, {fix.n_ranges} ranges")
+    # the fix's covariance holds its error (99.9 % of chi2(3)); this failed in about half
+    # of the runs (NEES 24-7000) before the causes were fixed (docs/daemon.md, "Restart and
+    # rejoin": inputs lost while the fix was computed; a hover fix on the z = 0 critical
+    # point of the mirror pair; a probe fix that searched one side of it)
+    assert nees < chi2.ppf(0.999, 3), (nees, err, fix.P, d.counters())
+    assert d.counters().get("join.window_input_gaps", 0) == 0, d.counters()
