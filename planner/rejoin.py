@@ -617,10 +617,14 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
     w_is /= w_is.sum()
     x_end_s = np.concatenate([p_[1] for p_ in pool])
     x0_s = np.concatenate([p_[2] for p_ in pool])
+    # the yaw unwrapped about the samples' circular mean (not the best minimum's yaw: the
+    # posterior's mass can sit pi from it, and unwrapping about it would split that mass
+    # between +pi and -pi, a variance near pi^2 measured in SITL)
+    mu_yaw = math.atan2(float(w_is @ np.sin(x0_s[:, 3])), float(w_is @ np.cos(x0_s[:, 3])))
+    x0_s[:, 3] = mu_yaw + wrap_angle(x0_s[:, 3] - mu_yaw)
     mean0 = w_is @ x0_s
     P0 = _wcov(w_is, x0_s, mean0)
-    ref = float(mean0[3])
-    x_end_s[:, 3] = ref + wrap_angle(x_end_s[:, 3] - ref)
+    x_end_s[:, 3] = x0_s[:, 3] + model.g[-1]     # the same unwrapping at the window's end
     mean_end = w_is @ x_end_s
     P_end = _wcov(w_is, x_end_s, mean_end)
     if yaw_free:   # the ranges say nothing about the yaw: the prior's moments, uncorrelated
