@@ -180,6 +180,9 @@ def test_with_three_anchors_the_covariance_is_not_over_confident_monte_carlo_nee
         err[3] = wrap_angle(err[3])
         e, P = err[:d], fix.P[:d, :d]
         vals.append(float(e @ np.linalg.solve(P, e)))
+        # the yaw's variance is that of an angle: at most the uniform's (the samples are
+        # unwrapped about their circular mean; about a yaw pi from the mass it was ~pi^2)
+        assert fix.P[3, 3] <= YAW_UNINFORMED_VAR * 1.0001, fix.P[3, 3]
     mean = float(np.mean(vals))
     lo, hi = chi2.ppf([0.005, 0.995], n * d) / n
     assert mean <= hi, (mean, lo, hi)
