@@ -99,7 +99,10 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     true = leader_frame(vehicles[1].pose_at(t_est), vehicles[3].pose_at(t_est))
     err = fix.x[:3] - true[:3]
     nees = float(err @ np.linalg.solve(fix.P[:3, :3], err))
-    assert fix.pos_sigma_max_m <= JOIN_MAX_SIGMA_M or fix.n_ranges > 0
+    # accepted at its sigma bound, or else only once the longest window (hover + probe)
+    # had passed (t_fix, from the daemon's start, is longer than its window)
+    assert fix.pos_sigma_max_m <= JOIN_MAX_SIGMA_M or t_fix >= JOIN_MAX_WINDOW_S + JOIN_PROBE_S, \
+        (fix.pos_sigma_max_m, t_fix)
     # a hovering vehicle's yaw is unobservable from ranges: the daemon flew its probe
     # (0.5 m/s forward and 0.3 m/s up, then back and down); the fix's yaw error is inside its own sigma (3.5 sigma:
     # the grid posterior is not Gaussian; measured 1.5 rad error with sigma 1.4 rad, the
