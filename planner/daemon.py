@@ -1320,25 +1320,33 @@ class Daemon:
         if late:
             self._counters["solve.late"] += 1
             self._solver_ok = False
-            return
+            if not braking:        # zero inputs cannot be stale: a late brake still brakes
+                return
+        plan = res.plan
         if braking:
             self._counters[f"solve.{res.status.value}"] += 1
             self._counters["solve.braking_plan"] += 1
             self._solver_ok = False
+            old = self.plan
+            if old is not None:
+                # zero inputs over the plan it replaces, so its age clock runs on: a run of
+                # failed solves still ends in hold and the stream stop (plan_valid)
+                plan = InputSpline(old.t_start_s, old.duration_s,
+                                   np.zeros_like(old.control_points), old.degree)
         else:
             self._counters["solve.accepted"] += 1
             if not res.status.converged:      # a capped solve's feasible iterate (FEASIBLE)
                 self._counters[f"solve.accepted_{res.status.value}"] += 1
             self._solver_ok = True
-        self.plan = res.plan
+        self.plan = plan
         self._plan_seq += 1
-        if self.config.planner.horizon_mode == "fixed_tf" and \
+        if not braking and self.config.planner.horizon_mode == "fixed_tf" and \
                 job.horizon_s - self.config.planner.replan_period_s < self.config.planner.min_horizon_s:
             self._plan_is_final = True
-            self._final_plan = res.plan
+            self._final_plan = plan
         try:
-            msg = Plan(self.vehicle_id, self._plan_seq, res.plan.t_start_s, res.plan.duration_s,
-                       np.asarray(res.plan.control_points), job.x_hat, job.P, res.plan.degree)
+            msg = Plan(self.vehicle_id, self._plan_seq, plan.t_start_s, plan.duration_s,
+                       np.asarray(plan.control_points), job.x_hat, job.P, plan.degree)
         except WireError as exc:
             self._counters[f"plan.not_published.{exc.reason.value}"] += 1
             return

@@ -84,6 +84,9 @@ log = logging.getLogger(__name__)
 #: iterate meets the standard of a converged one.  The collision rows already include the
 #: L h / 4 sampling margin (0.54 m at the defaults).
 FEASIBILITY_TOL_M = 1e-4
+# IPOPT's acceptable_constr_viol_tol (its default): how far a plan accepted at the acceptable
+# level may miss a constraint row
+ACCEPTABLE_VIOLATION_M = 1e-2
 #: A guess (the plan in force, shifted) "breaks a constraint" only beyond this violation (m):
 #: converged plans sit on their active rows and miss them by up to FEASIBILITY_TOL_M, and
 #: such a plan must not be replaced by a worse iterate for it.
@@ -154,7 +157,7 @@ class PlannerConfig:
     # least this fast until it is clear again (otherwise the problem is infeasible)
     separation_speed_m_s: float = 0.25
     max_wall_time_s: float = 0.5
-    relax_connectivity: bool = True   # on an infeasible solve, retry without the tree edges
+    relax_connectivity: bool = True   # on an infeasible solve, retry with relaxed tree edges
     max_iter: int = 200
     tol: float = 1e-4
 
@@ -230,8 +233,10 @@ class NeighbourInfo:
 
 @dataclass(frozen=True)
 class PlanResult:
-    """Outcome of one solve.  ``plan`` is the plan in force after it (the new one if the
-    solve was accepted, the previous one otherwise, None if there was none)."""
+    """Outcome of one solve.  ``plan`` is the plan in force after it: the new one if the
+    solve was accepted; after a failed solve the previous one (``kept_previous``), or, if
+    that one was unsafe (``LocalPlanner``: see its ``solve``), a braking plan of zero inputs
+    (``kept_previous`` False, status not accepted); None if there was none."""
 
     status: SolveStatus
     plan: InputSpline | None
@@ -838,8 +843,10 @@ class LocalPlanner(_Solver):
         ``own_pose0``: (4,) own pose at t0 in that frame (x_hat_i; zeros for the leader).
         ``own_prior_info_z``: P~_i^-1 (followers).  ``initial``: initial guess (default:
         the current plan shifted to the new horizon, else a slow circle).  An infeasible
-        problem with tree edges is retried once without them (``relax_connectivity``); the
-        result's message says so.
+        problem with tree edges is retried (``relax_connectivity``) with each tree edge only
+        kept from growing, then, if that is infeasible too, without tree edges; the result's
+        message says which.  A failed solve keeps the plan in force unless it is unsafe
+        (:meth:`_kept_plan_unsafe`): then the plan becomes zero inputs (braking).
         """
         values, lbg = self.parameters(t0_s, horizon_s, own_pose0, own_prior_info_z, neighbours)
         guess = initial if initial is not None else self.current
@@ -857,6 +864,8 @@ class LocalPlanner(_Solver):
                                                                                  neighbours)),
                                    ("tree edges dropped", self._without_tree_edges(
                                        lbg, len(neighbours)))):
+                if np.array_equal(relaxed, lbg):    # no edge longer than keep_within: the
+                    continue                        # first stage is the same problem
                 retry, plans = self._run(self.built, x0, p, relaxed, t0_s, horizon_s, 1,
                                          self.current, False)
                 result = replace(retry, message=f"connectivity relaxed ({stage}); {retry.message}",
@@ -907,18 +916,36 @@ class LocalPlanner(_Solver):
 
     def _kept_plan_unsafe(self, plan: InputSpline, own_pose0, t0_s: float, horizon_s: float,
                           values: dict, neighbours) -> str:
-        """Why ``plan`` may not be flown on (empty if it may): it comes within yl of a
-        neighbour's predicted samples, or takes a tree edge beyond ``max(keep_within, d0)``
-        (d0: the edge now), a bound the solver's own rows never exceed."""
-        own = predict_poses(own_pose0, plan, t0_s, horizon_s, self.cfg.n_steps)[1:, :3]
+        """Why ``plan`` may not be flown on (empty if it may).
+
+        * "unsafe": it comes within yl of a neighbour's predicted samples;
+        * "stretches a tree edge": over the plan's own time span (not the held last input
+          beyond it) a tree edge grows beyond ``max(keep_within, d0)`` (d0: the edge now)
+          by more than the plan's own solve could have left it: the distance between a
+          sample of this grid and the nearest one of the plan's grid (h/4 apart at most,
+          the collision margin's argument: ``L h / 4``) plus IPOPT's acceptable violation.
+          Such a plan is replaced by braking only if hovering is clear of every neighbour
+          (a stopped robot can sit in a neighbour's path too).
+        """
+        cfg = self.cfg
+        h = horizon_s / cfg.n_steps
+        own = predict_poses(own_pose0, plan, t0_s, horizon_s, cfg.n_steps)[1:, :3]
+        t_s = t0_s + 0.5 * h * np.arange(1, cfg.n_samples)
+        inside = t_s <= plan.t_end_s + 1e-9
+        slack = cfg.max_closing_speed_m_s * h / 4.0 + ACCEPTABLE_VIOLATION_M
+        stretched = False
+        hover_clear = True
         for k, nb in enumerate(neighbours):
-            d = np.linalg.norm(own - np.asarray(values[f"pos{k}"])[1:], axis=1)
-            if np.min(d) < self.cfg.collision_m:
+            nbr = np.asarray(values[f"pos{k}"])[1:]
+            d = np.linalg.norm(own - nbr, axis=1)
+            if np.min(d) < cfg.collision_m:
                 return "unsafe"
-            if nb.tree_edge and np.max(d) > max(self.cfg.keep_within_m, self._edge_d0(values, k)) \
-                    + FEASIBILITY_TOL_M:
-                return "stretches a tree edge"
-        return ""
+            hover_clear &= bool(np.min(np.linalg.norm(nbr - np.asarray(own_pose0)[:3], axis=1))
+                                >= cfg.collision_m)
+            if nb.tree_edge and np.any(inside) and np.max(d[inside]) > max(
+                    cfg.keep_within_m, self._edge_d0(values, k)) + slack:
+                stretched = True
+        return "stretches a tree edge" if stretched and hover_clear else ""
 
 
 class CentralPlanner(_Solver):

@@ -244,18 +244,21 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
         for i in robots:
             view = op.local_view(i, poses0, plans, inv, parent, priors, cfg.d_up_m,
                                  guard_band_m=band)
-            if not view:
-                # nobody within range: the robot plans its way back instead of flying on
-                # (which lost robots in Table III, docs/results.md).  Its tree edge is the
-                # nearest robot by the broadcast estimates (communication outreaches the
-                # ranging radio), a long edge that must shrink at separation_speed_m_s;
-                # every robot is in its view for collision avoidance (beyond Du they add
-                # no information)
-                conn["no_neighbour_skips"] += 1
+            in_tree = i == 0 or i in parent
+            if not view or not in_tree:
+                # nobody within range, or a group cut off from the leader: the robot plans
+                # its way back instead of flying on (which lost robots in Table III,
+                # docs/results.md).  Its tree edge is the nearest robot of the leader's tree
+                # by the broadcast estimates (communication outreaches the ranging radio), a
+                # long edge that must shrink at separation_speed_m_s; every robot is in its
+                # view for collision avoidance (beyond Du they add no information)
+                conn["no_neighbour_skips"] += not view      # (name kept: no neighbour in range)
                 conn["recovery_solves"] += 1
-                d = np.linalg.norm(poses0[:, :3] - poses0[i, :3], axis=1)
-                d[i] = np.inf
-                view = op.local_view(i, poses0, plans, inv, {i: int(np.argmin(d))}, priors,
+                anchors = [j for j in range(n) if j != i and (j == 0 or j in parent)] \
+                    or [j for j in range(n) if j != i]
+                d = np.linalg.norm(poses0[anchors, :3] - poses0[i, :3], axis=1)
+                view = op.local_view(i, poses0, plans, inv,
+                                     {**parent, i: anchors[int(np.argmin(d))]}, priors,
                                      np.inf, guard_band_m=band)
             res = planners[i].solve(t, horizon, poses0[i], priors.get(i), view,
                                     initial=plans[i] if first else None, warm=not first)

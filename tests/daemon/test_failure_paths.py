@@ -231,17 +231,20 @@ def test_failed_solves_keep_the_last_plan_while_valid_then_brake_hold_and_stop(r
 class InjectedBraking(LocalPlanner):
     """The real planner, with a switch that makes every later solve come back the way
     LocalPlanner.solve reports a failed solve whose plan in force was unsafe (a collision or
-    a stretched tree edge): not accepted, a zero-input plan instead of the kept one."""
+    a stretched tree edge): not accepted, a zero-input plan instead of the kept one, after
+    ``delay_s`` (longer than the solve deadline: a late result)."""
 
     braking = False
+    delay_s = 0.05
 
     def solve(self, t0_s, horizon_s, *args, **kw):
         if not self.braking:
             return super().solve(t0_s, horizon_s, *args, **kw)
-        time.sleep(0.05)
+        time.sleep(self.delay_s)
         self.current = InputSpline(t0_s, horizon_s, np.zeros((4, self.cfg.n_ctrl)), self.cfg.degree)
-        return PlanResult(SolveStatus.TIMEOUT, self.current, float("nan"), float("nan"), 0, 0.05,
-                          False, "injected; previous plan stretches a tree edge: braking")
+        return PlanResult(SolveStatus.TIMEOUT, self.current, float("nan"), float("nan"), 0,
+                          self.delay_s, False,
+                          "injected; previous plan stretches a tree edge: braking")
 
 
 def test_a_braking_plan_from_a_failed_solve_is_flown_and_published(rig):
@@ -249,6 +252,7 @@ def test_a_braking_plan_from_a_failed_solve_is_flown_and_published(rig):
     planner.braking = True
     assert wait(lambda: (leader.twist() or True)
                 and d.counters().get("solve.braking_plan", 0) >= 1, 30.0), d.counters()
+    t_first_brake = d.clock.now_s()
     assert np.all(d.plan.control_points == 0.0)
     assert d.counters().get("solve.timeout", 0) >= 1
     assert observer.wait_until(lambda: (p := observer.latest_plan(2)) is not None
@@ -258,7 +262,34 @@ def test_a_braking_plan_from_a_failed_solve_is_flown_and_published(rig):
     pump(leader.twist, 2.0)
     tail = veh.setpoints[-5:]
     assert tail and all(np.all(setpoint_frd(s) == 0) for s in tail), [setpoint_frd(s) for s in tail]
-    assert d.mode is Mode.DEGRADED
+    # braking plans keep the age clock of the plan they replace, so failing solves still
+    # end in brake, hold and the stream stop (ARCHITECTURE: never fly on a stale command):
+    # a later braking result (its solve started after the first brake) does not restart it
+    assert wait(lambda: (leader.twist() or True)
+                and d.counters().get("solve.braking_plan", 0) >= 2, 30.0), d.counters()
+    assert d.plan.t_start_s < t_first_brake
+    modes = set()
+    ok = wait(lambda: (leader.twist() or True, modes.add(d.mode))
+              and d.counters().get("stream.stopped_after_hold", 0) == 1, 30.0)
+    assert ok, (modes, d.counters())
+    assert Mode.HOLDING in modes
+
+
+def test_a_late_braking_plan_is_still_flown(rig):
+    # a zero plan cannot be stale: a braking result after the solve deadline (4 s) brakes
+    veh = rig.vehicle(TrackingVehicle(2, (3.0, 0.0, 0.0, 0.0)))
+    leader = FakeLeader(rig.bus("lbrk", 1))
+    cfg = config(safety={"plan_max_age_s": 8.0})
+    planner = InjectedBraking(cfg.planner.planner_config(), Role.FOLLOWER, 1,
+                              cfg.planner.objective_enum)
+    d = rig.daemon(2, cfg, veh, "lbrk", planner=planner)
+    assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0)
+    planner.delay_s = cfg.planner.deadline_s + 0.3
+    planner.braking = True
+    assert wait(lambda: (leader.twist() or True)
+                and d.counters().get("solve.braking_plan", 0) >= 1, 30.0), d.counters()
+    assert d.counters().get("solve.late", 0) >= 1
+    assert np.all(d.plan.control_points == 0.0) and d.plan_valid(d.clock.now_s())
 
 
 # ---------------------------------------------------------------- stale neighbour plans

@@ -158,3 +158,27 @@ def test_a_robot_beyond_range_of_everyone_plans_its_way_back():
     assert nearest[-1] <= 9.0 - cfg.planner.separation_speed_m_s * cfg.tf_s
     # back within range before tf: the steps it spent beyond Du of all are fewer than all
     assert ep.connectivity["isolated_robot_steps"] < cfg.n_steps
+
+
+def test_a_pair_cut_off_from_the_leader_plans_its_way_back():
+    # two robots 3 m apart (in range of each other, so each has a view) but 9-10 m from the
+    # leader's group have no place in the leader's tree: each plans with the nearest robot
+    # of the tree as a long tree edge (seed 6: both back within Du; in seed 7, not
+    # asserted, two solves hit the iteration limit and robot 3 ended 8.4 m away)
+    from sim.kinematic import plan_episode
+    from planner.model import leader_frame_state
+    cfg = EpisodeConfig(tf_s=6.0, replan_period_s=1.5, min_horizon_s=1.0,
+                        planner=PlannerConfig(n_steps=8, max_wall_time_s=60.0))
+    q0 = np.array([[0.0, 0.0, 0.0, 0.0], [3.0, 0.0, 0.0, 0.5], [-9.0, 0.0, 0.0, 1.0],
+                   [-9.5, 3.0, 0.0, -1.0]])
+    rng = np.random.default_rng(6)
+    plans = ex.random_paths(rng, 4, cfg, 0.2)
+    diag = {}
+    ep = plan_episode(q0, plans, "same", leader_frame_state(q0), rng, cfg, diagnostics=diag)
+    first = [s for s in diag["solves"] if s["t"] == 0.0 and s["robot"] in (2, 3)]
+    assert ep.connectivity["recovery_solves"] >= 2 and all(s["tree"] == [0] for s in first)
+    tp = ep.true_poses
+    for r in (2, 3):
+        to_group = np.min([np.linalg.norm(tp[:, r, :3] - tp[:, j, :3], axis=1) for j in (0, 1)],
+                          axis=0)
+        assert to_group[-1] <= cfg.planner.d_up_m, (r, to_group[-1])

@@ -338,25 +338,28 @@ def test_pair_found_inside_the_collision_distance_must_separate_and_can():
 
 
 def test_conflicting_long_edges_are_relaxed_to_not_growing_before_being_dropped():
-    """Two hovering tree neighbours 6 m away on opposite sides (Table III's conflicting
-    edges): both cannot shrink (d1 + d2 >= 12 m for any position), so the problem is
-    infeasible; the first relaxation lifts only the shrink requirement, and the plan keeps
-    both edges within their present 6 m on the solver's grid (dropping the edges, as before,
-    let the robot fly wherever the information was)."""
+    """Two hovering tree neighbours 6.5 m away, 160 degrees apart (Table III's conflicting
+    edges): they are 12.8 m apart, so both edges cannot shrink to keep_within (2 x 5 m <
+    12.8 m) and the problem is infeasible; the first relaxation lifts only the shrink
+    requirement (a lens about 0.2 m thick and 1.1 m wide where neither edge is longer than
+    6.5 m), and the plan keeps both edges within their present 6.5 m on the solver's grid.
+    Dropping the edges, as before, let the robot fly wherever the information was."""
     q, plans = scenario(3)
     nbrs, priors = follower_problem(q, plans)
     planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
     pose = np.array([0.0, 0.0, 0.0, 0.0])
-    sides = [op.NeighbourInfo(0, np.array([6.0, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise, True),
-             op.NeighbourInfo(2, np.array([-6.0, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise, True)]
+    a = np.deg2rad(160.0)
+    sides = [op.NeighbourInfo(0, np.array([6.5, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise, True),
+             op.NeighbourInfo(2, np.array([6.5 * np.cos(a), 6.5 * np.sin(a), 0.0, 0.0]), None,
+                              nbrs[0].inv_noise, True)]
     res = planner.solve(0.0, TF, pose, priors[1], sides, initial=plans[1], warm=False)
-    assert res.status.converged, res.message
+    assert res.status is op.SolveStatus.OPTIMAL, res.message
     assert "connectivity relaxed (tree edges may not grow)" in res.message
     own = op.predict_poses(pose, res.plan, 0.0, TF, CFG.n_steps)[1:, :3]
     for nb in sides:
         d = np.linalg.norm(own - nb.pose0[:3], axis=1)
-        # IPOPT's constraint tolerance (1e-4, scaled) on distances of a few metres
-        assert d.max() <= 6.0 + 1e-3, (nb.vehicle_id, d.max())
+        # IPOPT's constraint tolerance at OPTIMAL (1e-4, on rows in metres), with margin
+        assert d.max() <= 6.5 + 1e-3, (nb.vehicle_id, d.max())
 
 
 def test_kept_plan_that_stretches_a_tree_edge_is_replaced_by_braking():
@@ -379,3 +382,25 @@ def test_kept_plan_that_stretches_a_tree_edge_is_replaced_by_braking():
             assert np.all(res.plan.control_points == 0.0) and hurried.current is res.plan
         else:           # 4 m shrinking to 3.25 m (yl + clearance is 1 m): flown on
             assert res.kept_previous and res.plan is plan
+
+
+def test_a_plan_holding_its_tree_edge_at_keep_within_is_flown_on_after_a_timeout():
+    """No false alarm: the optimum of a robot whose tree parent hovers 4.8 m away holds the
+    edge at keep_within (5 m, the information pulls it out); a re-solve 1 s later that times
+    out samples the kept plan on a shifted grid, between the old samples, where the edge is
+    up to ~(v h/4)^2 / (2 keep_within) longer: within the check's slack, so it flies on."""
+    q, plans = scenario(3)
+    nbrs, priors = follower_problem(q, plans)
+    pose = np.array([0.0, 0.0, 0.0, 0.0])
+    parent = [op.NeighbourInfo(0, np.array([4.8, 0.0, 0.0, 0.0]), None, nbrs[0].inv_noise, True)]
+    first = op.LocalPlanner(CFG, op.Role.FOLLOWER, 1).solve(0.0, TF, pose, priors[1], parent,
+                                                            initial=plans[1], warm=False)
+    assert first.status.converged
+    own = op.predict_poses(pose, first.plan, 0.0, TF, CFG.n_steps)[1:, :3]
+    assert np.linalg.norm(own - parent[0].pose0[:3], axis=1).max() >= CFG.keep_within_m - 1e-2
+    later = op.predict_poses(pose, first.plan, 0.0, 1.0, 1)[-1]       # the pose 1 s on
+    hurried = op.LocalPlanner(replace(CFG, max_wall_time_s=1e-4), op.Role.FOLLOWER, 1)
+    hurried.current = first.plan
+    res = hurried.solve(1.0, TF - 1.0, later, priors[1], parent)
+    assert res.status is op.SolveStatus.TIMEOUT
+    assert res.kept_previous and res.plan is first.plan, res.message
