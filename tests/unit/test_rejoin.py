@@ -79,20 +79,27 @@ def window(rng, poses, tw, *, noise=True, anchor_bias=True, anchors=(0, 2)):
     inputs = np.stack([tw[:, 0], tw[:, 1]], axis=1)
     bias = {a: rng.multivariate_normal(np.zeros(3), P_J) if anchor_bias else np.zeros(3)
             for a in anchors}
+    return inputs, range_records(rng, poses, anchors, bias, R_VAR, noise=noise, alternate=True)
+
+
+def range_records(rng, poses, anchors, bias, var_m2, *, noise=True, alternate=False):
+    """Both directions (d_ia and d_ai) of every pair (i = 1, j in ``anchors``) at every
+    step, or, with ``alternate``, the leader's at even and the others' at odd steps; j's
+    broadcast position off by ``bias[j]``."""
     out = []
     for k in range(K + 1):
         for a in anchors:
-            if (k + (a > 0)) % 2:
+            if alternate and (k + (a > 0)) % 2:
                 continue
             d = float(np.linalg.norm(poses[k, 1, :3] - poses[k, a, :3]))
-            for _ in range(2):       # d_ia and d_ai
-                z = d + (rng.normal(0.0, math.sqrt(R_VAR)) if noise else 0.0)
+            for _ in range(2):
+                z = d + (rng.normal(0.0, math.sqrt(var_m2)) if noise else 0.0)
                 if a == 0:
-                    out.append(WindowRange(k, z, R_VAR, 0))
+                    out.append(WindowRange(k, z, var_m2, 0))
                 else:
                     pos = leader_frame(poses[k, 0], poses[k, a])[:3] + bias[a]
-                    out.append(WindowRange(k, z, R_VAR, a, pos, P_J))
-    return inputs, out
+                    out.append(WindowRange(k, z, var_m2, a, pos, P_J))
+    return out
 
 
 def test_the_closed_form_window_model_matches_an_independent_integration():
@@ -266,18 +273,7 @@ def weak_ranges(rng, poses, tw, *, anchors, var_m2=WEAK_R_VAR):
     drawn from P_J (constant over the window)."""
     inputs = np.stack([tw[:, 0], tw[:, 1]], axis=1)
     bias = {a: rng.multivariate_normal(np.zeros(3), P_J) for a in anchors}
-    out = []
-    for k in range(K + 1):
-        for a in anchors:
-            d = float(np.linalg.norm(poses[k, 1, :3] - poses[k, a, :3]))
-            for _ in range(2):
-                z = d + rng.normal(0.0, math.sqrt(var_m2))
-                if a == 0:
-                    out.append(WindowRange(k, z, var_m2, 0))
-                else:
-                    pos = leader_frame(poses[k, 0], poses[k, a])[:3] + bias[a]
-                    out.append(WindowRange(k, z, var_m2, a, pos, P_J))
-    return inputs, out
+    return inputs, range_records(rng, poses, anchors, bias, var_m2)
 
 
 def test_weak_geometries_the_fix_covariance_holds_its_error_nees_coverage():
