@@ -869,7 +869,8 @@ class LocalPlanner(_Solver):
                 retry, plans = self._run(self.built, x0, p, relaxed, t0_s, horizon_s, 1,
                                          self.current, False)
                 result = replace(retry, message=f"connectivity relaxed ({stage}); {retry.message}",
-                                 solve_time_s=result.solve_time_s + retry.solve_time_s)
+                                 solve_time_s=result.solve_time_s + retry.solve_time_s,
+                                 iterations=result.iterations + retry.iterations)
                 if retry.status is not SolveStatus.INFEASIBLE:
                     break
         if plans:
