@@ -75,7 +75,11 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     cfg = config(swarm={"vehicle_ids": [1, 2, 3]},
                  vehicles={"2": {"x0": [-2.5, 3.5, 0.5, 0.5]},
                            # the take-off prior: metres and 1.3 rad off the truth by now
-                           "3": {"x0": [0.0, 4.5, 0.0, -1.0]}})
+                           "3": {"x0": [0.0, 4.5, 0.0, -1.0]}},
+                 # the join is the subject here, not plan expiry (test_failure_paths): under
+                 # load (a SITL soak beside it) solves came late, the 3 s plan expired and
+                 # the stream stop latched before the limiter had caught up
+                 safety={"plan_max_age_s": 8.0})
     vehicles = {i: rig.vehicle(TrackingVehicle(i, POSES[i])) for i in (1, 2, 3)}
     with vehicles[1]._plock:
         vehicles[1]._twist_flu = np.array(LEADER_TWIST)
