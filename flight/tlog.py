@@ -123,11 +123,13 @@ class TlogWriter:
         time_s : float, optional
             Seconds since the Unix epoch; default now.
         """
-        t = self._wall_clock() if time_s is None else time_s
-        usec = int(t * 1e6) & ~3
         with self._lock:
             if self._file is None:
                 return
+            # stamped under the lock: the send and receive threads both write, and a stamp
+            # taken before waiting for the lock put records 0.15 ms out of order under load
+            t = self._wall_clock() if time_s is None else time_s
+            usec = int(t * 1e6) & ~3
             self._file.write(_STAMP.pack(usec) + bytes(packet))
             self._file.flush()
             self.records_written += 1
