@@ -894,10 +894,16 @@ class LocalPlanner(_Solver):
         return float(np.linalg.norm(np.asarray(values[f"pos{k}"])[0]
                                     - np.asarray(values["pose0"])[:3]))
 
+    def _connectivity_rows(self, k: int) -> slice:
+        """Neighbour slot k's connectivity rows in the inequality vector (see
+        :meth:`parameters`: per slot, n_con collision rows, then n_con connectivity rows)."""
+        n_con = self.cfg.n_samples - 1
+        return slice((2 * k + 1) * n_con, (2 * k + 2) * n_con)
+
     def _not_growing(self, lbg: np.ndarray, values: dict, neighbours) -> np.ndarray:
         """Lower bounds with each tree edge's row ``allowed(t) - d >= 0`` turned into
         ``max(keep_within, d0) - d >= 0``: the shrink requirement of a long edge lifted."""
-        cfg, n_con = self.cfg, self.cfg.n_samples - 1
+        cfg = self.cfg
         h = float(values["h"])
         t_s = 0.5 * h * np.arange(1, cfg.n_samples)
         out = lbg.copy()
@@ -905,14 +911,13 @@ class LocalPlanner(_Solver):
             if nb.tree_edge:
                 d0 = self._edge_d0(values, k)
                 allowed = np.maximum(cfg.keep_within_m, d0 - cfg.separation_speed_m_s * t_s)
-                out[(2 * k + 1) * n_con:(2 * k + 2) * n_con] = allowed - max(cfg.keep_within_m, d0)
+                out[self._connectivity_rows(k)] = allowed - max(cfg.keep_within_m, d0)
         return out
 
     def _without_tree_edges(self, lbg: np.ndarray, n_neighbours: int) -> np.ndarray:
-        n_con = self.cfg.n_samples - 1
         out = lbg.copy()
         for k in range(n_neighbours):
-            out[(2 * k + 1) * n_con:(2 * k + 2) * n_con] = -np.inf
+            out[self._connectivity_rows(k)] = -np.inf
         return out
 
     def _kept_plan_unsafe(self, plan: InputSpline, own_pose0, t0_s: float, horizon_s: float,
