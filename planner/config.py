@@ -36,7 +36,7 @@ import numpy as np
 
 from planner.estimation import EstimationConfig
 from planner.model import D_LOW_M, D_UP_M
-from planner.optimize import Objective, PlannerConfig
+from planner.optimize import COLLISION_RULES, Objective, PlannerConfig
 from planner.safety import AltitudeFloor
 
 __all__ = [
@@ -174,6 +174,9 @@ class PlanningSection:
     d_up_m: float = D_UP_M             # paper Du = 7 m
     collision_m: float = 1.0           # yl
     keep_within_m: float = D_LOW_M
+    # daemons replan at once (Jacobi): "halfspace" keeps pairs apart whatever both choose,
+    # over the next T_r + solve deadline (planner.optimize.PlannerConfig, docs/math.md)
+    collision_rule: str = "halfspace"
     horizon_mode: str = "receding"     # or "fixed_tf" (the paper's fixed final time)
     horizon_s: float = 15.0            # paper tf = 15 s; receding: T_h
     replan_period_s: float = 1.0       # T_r
@@ -201,6 +204,7 @@ class PlanningSection:
         if not self.collision_m < self.keep_within_m <= self.d_up_m:
             raise _fail("planner.keep_within_m",
                         "need planner.collision_m < keep_within_m <= planner.d_up_m")
+        _choice("planner.collision_rule", self.collision_rule, COLLISION_RULES)
         _choice("planner.horizon_mode", self.horizon_mode, ("receding", "fixed_tf"))
         _number("planner.horizon_s", self.horizon_s, lo=0.0, lo_open=True, hi=600.0)
         _number("planner.replan_period_s", self.replan_period_s, lo=0.0, lo_open=True)
@@ -219,7 +223,10 @@ class PlanningSection:
         return PlannerConfig(n_ctrl=self.n_ctrl, degree=self.degree, n_steps=self.n_steps,
                              u_low=self.u_low, u_up=self.u_up, d_low_m=self.d_low_m,
                              d_up_m=self.d_up_m, collision_m=self.collision_m,
-                             keep_within_m=self.keep_within_m, max_wall_time_s=self.max_solve_s)
+                             keep_within_m=self.keep_within_m,
+                             collision_rule=self.collision_rule,
+                             halfspace_window_s=self.replan_period_s + self.deadline_s,
+                             max_wall_time_s=self.max_solve_s)
 
     @property
     def objective_enum(self) -> Objective:

@@ -37,15 +37,15 @@ import numpy as np
 from planner.config import SwarmConfig
 from planner.estimation import DecentralizedEKF, RangeMeasurement
 from planner.gramian import inverse_noise_pairs, prior_info_z
-from planner.optimize import (LocalPlanner, NeighbourInfo, PlanResult, Role, clearance_m,
-                              position_sigma_m)
+from planner.optimize import (LocalPlanner, NeighbourInfo, PlanResult, Role, advance_pose,
+                              clearance_m, position_sigma_m)
 from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, Status, TickAck,
                                 WireError, is_fresh)
 from planner.rejoin import WindowRange, fix_from_ranges
 from planner.ports import (AckedStep, Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort,
                            VehicleTelemetry)
 from planner.safety import RangeGuard, RangeGuardMonitor
-from planner.spline import InputSpline
+from planner.spline import InputSpline, PlanSequence
 
 __all__ = ["Daemon", "DaemonSnapshot", "SolveJob", "SolverWorker", "select_parent"]
 
@@ -109,6 +109,12 @@ class SolveJob:
     x_hat: np.ndarray
     P: np.ndarray
     initial: InputSpline | None = None
+    #: the plan in force as the neighbours know it (the last published one, None once it
+    #: expired: the vehicle hovers); the half-space collision rows are built from it
+    own_plan: InputSpline | PlanSequence | None = None
+    #: when the job was handed over (``t0_s`` is later by the commit time, see
+    #: :meth:`Daemon._submit_solve`); a result later than this plus the deadline is late
+    submitted_s: float | None = None
 
 
 class SolverWorker:
@@ -186,7 +192,7 @@ class SolverWorker:
             try:
                 res: PlanResult | Exception = self.planner.solve(
                     job.t0_s, job.horizon_s, job.own_pose0, job.own_prior_info_z,
-                    list(job.neighbours), initial=job.initial)
+                    list(job.neighbours), initial=job.initial, own_plan=job.own_plan)
             except Exception as exc:  # a solver bug must not kill the daemon
                 log.exception("solve raised")
                 res = exc
@@ -283,7 +289,7 @@ class Daemon:
         guard = RangeGuard(pcfg.collision_m, math.sqrt(config.estimation.r_m2),
                            pcfg.max_closing_speed_m_s, sf.guard_latency_s)
         self._guard = RangeGuardMonitor(guard) if sf.range_guard else None
-        self._guard_band_m = guard.band_m if sf.range_guard else 0.0
+        self._guard_band_m = guard.plan_margin_m if sf.range_guard else 0.0
         self._guard_brake = False
         self._floor = sf.altitude_floor()          # None: off (safety.floor_m = 0)
         self._floor_alt_m: float | None = None     # own height above home this tick (fresh)
@@ -293,6 +299,13 @@ class Daemon:
         self._range_buf: list = []
         self._last_range_ok_s = -math.inf
         self.plan: InputSpline | None = None
+        # accepted plans that start later (at their solve's deadline, _submit_solve), by
+        # start time: each takes over from self.plan at its start (_promote_pending)
+        self._pending_plans: list[InputSpline] = []
+        self._solve_latencies_s: collections.deque = collections.deque(maxlen=5)
+        # neighbours' recent plans (a plan published before it starts needs the one it
+        # replaces to predict the neighbour up to its start)
+        self._nbr_plans: dict[int, collections.deque] = {}
         self._plan_seq = 0
         self._plan_is_final = False       # fixed-tf: no more replanning
         self._final_plan: InputSpline | None = None   # the plan accepted as the last one
@@ -744,6 +757,9 @@ class Daemon:
     def _on_plan_received(self, msg) -> None:
         if isinstance(msg, Plan):
             self._plan_seen[msg.vehicle_id] = (msg.seq, self.clock.now_s())
+            with self._peer_lock:
+                self._nbr_plans.setdefault(msg.vehicle_id,
+                                           collections.deque(maxlen=4)).append(msg)
             # when it started planning, at the latest (a replan every T_r at most)
             since = msg.t_start_s - (msg.seq - 1) * self.config.planner.replan_period_s
             old = self._nbr_planning_since.get(msg.vehicle_id)
@@ -800,6 +816,7 @@ class Daemon:
         neighbours = self._neighbour_set(now, nbr_states)
         self._neighbours = tuple(sorted(neighbours))
         self._collect_solve(now)
+        self._promote_pending(now)
         self._guard_step(now)
         if tel.link_alive and neighbours and now >= self._next_replan_s and not self._plan_is_final \
                 and self._join_state != "joining":
@@ -1214,8 +1231,18 @@ class Daemon:
         if horizon is None:
             return
         sw, sf, pc = self.config.swarm, self.config.safety, self.config.planner
+        # the new plan starts when the solve is expected back (_commit_s), from where the
+        # plan in force takes the vehicle by then: a plan made from the pose at
+        # submission, flown from when it comes back, misses by what the two plans differ
+        # over the solve (metres when solves take seconds)
+        commit = self._commit_s()
+        t_plan = now + commit
+        if commit > 0 and pc.horizon_mode == "fixed_tf":
+            horizon = self._horizon(t_plan)
+            if horizon is None:
+                return
         plans = self._peer_latest(Kind.PLAN, now, sf.neighbour_plan_max_age_s,
-                                      max_lead_s=pc.replan_period_s)
+                                      max_lead_s=self._plan_max_lead_s())
         positions = {self.vehicle_id: self._own_position()}
         positions.update({j: st.x_hat[:3] for j, st in states.items()})
         parent = select_parent(self.vehicle_id, sw.leader_id, positions, pc.d_up_m)
@@ -1245,11 +1272,13 @@ class Daemon:
                         self._plan_used[j] = plan_msg.seq
                         self.plan_uses.append((j, plan_msg.seq, seen[1], now))
                         del self.plan_uses[:-1000]
+            if spline is not None:
+                spline = self._with_predecessor(j, plan_msg, spline, now)
             if j == sw.leader_id:
-                pose0, prior = np.zeros(4), None
+                pose0, prior, t_pose = np.zeros(4), None, now
             else:
                 st = states[j]
-                pose0 = np.asarray(st.x_hat, dtype=float)
+                pose0, t_pose = np.asarray(st.x_hat, dtype=float), min(float(st.t_s), now)
                 try:
                     prior = prior_info_z(np.asarray(st.P, dtype=float), float(st.x_hat[3]))
                 except (np.linalg.LinAlgError, ValueError):
@@ -1262,26 +1291,33 @@ class Daemon:
                 j, sw.leader_id, {**positions, j: pose0[:3]}, pc.d_up_m) == self.vehicle_id)
             if self.is_leader:
                 tree = True   # every follower in range is a child of the leader
-            infos.append(NeighbourInfo(self.config.swarm.index_of(j), pose0, spline,
+            infos.append(NeighbourInfo(self.config.swarm.index_of(j),
+                                       advance_pose(pose0, spline, t_pose, t_plan), spline,
                                        self._inv_noise, bool(tree), prior,
                                        self._guard_band_m + clearance_m(
                                            own_sigma, position_sigma_m(prior))))
         if self.is_leader:
             pose0, own_prior, x_hat, P = np.zeros(4), None, np.zeros(4), np.zeros((4, 4))
+            t_pose = now
         else:
             est = self._est
             if est is None:
                 return
-            _, x_hat, P = est
+            t_pose, x_hat, P = est
+            t_pose = min(float(t_pose), now)
             pose0, own_prior = x_hat, prior_info_z(P, float(x_hat[3]))
+        # from the estimate's own time (the EKF runs a lag behind) to the plan's start
+        in_force = self._own_plans(t_pose, t_plan)
+        pose0 = advance_pose(pose0, in_force, t_pose, t_plan)
         initial = None
         if self.planner.current is None and pc.initial_guess == "random":
             # zero inputs are a stationary point of the objective when everyone hovers:
             # the first solve starts from a random path (the paper's protocol)
             lo, hi = pc.u_low, pc.u_up
             ctrl = self._rng.uniform(0.5 * lo, 0.5 * hi, (4, pc.n_ctrl))
-            initial = InputSpline(now, horizon, ctrl, pc.degree)
-        job = SolveJob(now, horizon, pose0, own_prior, tuple(infos), x_hat, P, initial)
+            initial = InputSpline(t_plan, horizon, ctrl, pc.degree)
+        job = SolveJob(t_plan, horizon, pose0, own_prior, tuple(infos), x_hat, P, initial,
+                       in_force, now)
         if self.worker.submit(job):
             self._counters["solve.submitted"] += 1
             # lockstep: the next replan on the swarm's common grid k T_r of simulation time
@@ -1299,6 +1335,71 @@ class Daemon:
                               LOCKSTEP_SOLVE_TIMEOUT_S)
                 self._collect_solve(now)
 
+    def _commit_s(self) -> float:
+        """Time from a submission to its plan's start: the solve's expected latency, 1.25
+        times the longest of the last few (from submission to collection) plus a tick,
+        at most ``planner.solve_deadline_s``; 0 in lockstep (a solve takes no simulation
+        time) and before the first result (hovering: the pose cannot drift)."""
+        if self.lockstep or not self._solve_latencies_s:
+            return 0.0
+        expected = 1.25 * max(self._solve_latencies_s) + self.config.estimation.ts_s
+        return min(self.config.planner.deadline_s, expected)
+
+    def _plan_max_lead_s(self) -> float:
+        """How far in the future a neighbour's plan may start and still be used: its solve's
+        commit time (``planner.solve_deadline_s``) plus a replanning period of clock
+        offset."""
+        pc = self.config.planner
+        return pc.replan_period_s + (0.0 if self.lockstep else pc.deadline_s)
+
+    def _with_predecessor(self, j: int, msg: Plan, spline: InputSpline, now: float):
+        """Neighbour j's motion from ``now`` on: ``spline``, preceded, if it starts later
+        than ``now``, by the plans it takes over from (those of j's recent plans that
+        start before it: the last one started by ``now`` and any still pending), as a
+        PlanSequence."""
+        if spline.t_start_s <= now:
+            return spline
+        with self._peer_lock:
+            older = sorted((m for m in self._nbr_plans.get(j, ())
+                            if m.seq < msg.seq and m.t_start_s < msg.t_start_s),
+                           key=lambda m: m.seq)
+        started = [m for m in older if m.t_start_s <= now]
+        chain = ([started[-1]] if started else []) + [m for m in older if m.t_start_s > now]
+        before = []
+        for m in chain:
+            try:
+                before.append(InputSpline(m.t_start_s, m.duration_s,
+                                          np.asarray(m.control_points), m.degree))
+            except ValueError:
+                return spline
+        starts = [b.t_start_s for b in before]
+        if not before or starts != sorted(starts):
+            return spline
+        return PlanSequence((*before, spline))
+
+    def _own_plans(self, now: float, t_plan: float):
+        """The vehicle's own motion from ``now`` to past ``t_plan`` as the neighbours know
+        it: the plan in force (hovering if none is), then a pending one from its start."""
+        in_force = self.plan if self.plan is not None and self.plan_valid(now) else None
+        pending = self._pending_plans
+        if not pending:
+            return in_force
+        if in_force is None:
+            span = max(pending[0].t_start_s - now, 1e-3)
+            in_force = InputSpline(now, span, np.zeros_like(pending[0].control_points),
+                                   pending[0].degree)
+        return PlanSequence((in_force, *pending))
+
+    @property
+    def last_accepted_plan(self) -> InputSpline | None:
+        """The newest plan accepted: the last pending one, else the plan in force."""
+        return self._pending_plans[-1] if self._pending_plans else self.plan
+
+    def _promote_pending(self, now: float) -> None:
+        """Pending plans take over once their start has come (the latest started one)."""
+        while self._pending_plans and now >= self._pending_plans[0].t_start_s:
+            self.plan = self._pending_plans.pop(0)
+
     def _collect_solve(self, now: float) -> None:
         got = self.worker.take()
         if got is None:
@@ -1309,7 +1410,9 @@ class Daemon:
             self._solver_ok = False
             return
         self._last_solve_s = float(res.solve_time_s)
-        late = finished_s - job.t0_s > self.config.planner.deadline_s
+        submitted = job.t0_s if job.submitted_s is None else job.submitted_s
+        self._solve_latencies_s.append(max(0.0, now - submitted))
+        late = finished_s - submitted > self.config.planner.deadline_s
         # a failed solve whose plan in force was unsafe comes back with a braking plan
         # (zero inputs, planner.optimize.LocalPlanner.solve): fly and publish that one
         braking = not res.status.accepted and not res.kept_previous and res.plan is not None
@@ -1338,7 +1441,11 @@ class Daemon:
             if not res.status.converged:      # a capped solve's feasible iterate (FEASIBLE)
                 self._counters[f"solve.accepted_{res.status.value}"] += 1
             self._solver_ok = True
-        self.plan = plan
+        if braking or plan.t_start_s <= now:
+            self.plan = plan
+            self._pending_plans = []
+        else:
+            self._pending_plans.append(plan)     # flown from its start (_promote_pending)
         self._plan_seq += 1
         if not braking and self.config.planner.horizon_mode == "fixed_tf" and \
                 job.horizon_s - self.config.planner.replan_period_s < self.config.planner.min_horizon_s:
@@ -1385,6 +1492,7 @@ class Daemon:
 
     # -- command
     def _command(self, now: float, tel: VehicleTelemetry, have_neighbours: bool) -> None:
+        self._promote_pending(now)
         sf = self.config.safety
         fresh = tel.alt_above_home_m is not None and tel.altitude_age_s <= sf.telemetry_max_age_s
         self._floor_alt_m = tel.alt_above_home_m if fresh else None

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -65,6 +66,9 @@ __all__ = [
     "Role",
     "SolveStatus",
     "PlannerConfig",
+    "COLLISION_RULES",
+    "advance_pose",
+    "IN_FORCE",
     "NeighbourInfo",
     "PlanResult",
     "LocalPlanner",
@@ -94,6 +98,12 @@ GUESS_VIOLATION_M = 1e-3
 #: Relative gain in the metric over the initial guess for which an interrupted solve's
 #: feasible iterate replaces the plan in force (a smaller one is not worth a new plan).
 MIN_IMPROVEMENT = 1e-3
+
+
+#: default of ``own_plan`` arguments: the planner's own plan in force (``current``)
+IN_FORCE = object()
+#: PlannerConfig.collision_rule values
+COLLISION_RULES = ("halfspace", "distance")
 
 
 class Objective(str, enum.Enum):
@@ -156,6 +166,16 @@ class PlannerConfig:
     # a pair found closer than the collision distance at planning time must separate at
     # least this fast until it is clear again (otherwise the problem is infeasible)
     separation_speed_m_s: float = 0.25
+    # how a robot keeps yl from a neighbour's predicted samples (docs/math.md):
+    # "halfspace": on its own side of the plane between its own plan in force and the
+    # neighbour's, at every sample, with half the requirement (consistent when both ends
+    # replan at once: the daemon); "distance": the distance itself (exact when the
+    # neighbour's plan is the one it will fly: a sequential, Gauss-Seidel round)
+    collision_rule: str = "distance"
+    # "halfspace": the samples within this time of the planning instant use the half-space
+    # rows, later ones the distance rows (the plan is flown only until the next replan, and
+    # half-spaces all the way forbid a pair to circle each other within one horizon)
+    halfspace_window_s: float = math.inf
     max_wall_time_s: float = 0.5
     relax_connectivity: bool = True   # on an infeasible solve, retry with relaxed tree edges
     max_iter: int = 200
@@ -172,6 +192,11 @@ class PlannerConfig:
             raise ValueError("u_low, u_up: must be finite with u_low < u_up")
         if not (0.0 < self.collision_m < self.keep_within_m <= self.d_up_m):
             raise ValueError("collision_m, keep_within_m: need 0 < collision_m < keep_within_m <= d_up_m")
+        if self.collision_rule not in COLLISION_RULES:
+            raise ValueError(f"collision_rule: expected one of {COLLISION_RULES}, "
+                             f"got {self.collision_rule!r}")
+        if not (self.halfspace_window_s > 0):      # inf allowed: the whole horizon
+            raise ValueError(f"halfspace_window_s: must be > 0, got {self.halfspace_window_s!r}")
         for name in ("max_wall_time_s", "tol", "separation_speed_m_s"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
@@ -263,6 +288,19 @@ def predict_poses(pose0, plan: InputSpline | None, t0_s: float, horizon_s: float
     return np.stack(cols, axis=-1)
 
 
+def advance_pose(pose, plan, t_from_s: float, t_to_s: float,
+                 max_step_s: float = 0.05) -> np.ndarray:
+    """Pose (4,) at ``t_to_s`` of a robot at ``pose`` at ``t_from_s`` flying ``plan``
+    (an InputSpline, a PlanSequence, or None: hovering), in ZOH steps of at most
+    ``max_step_s``.  ``t_to_s <= t_from_s`` returns the pose unchanged."""
+    pose = np.asarray(pose, dtype=float)
+    span = float(t_to_s) - float(t_from_s)
+    if not span > 0.0:
+        return pose.copy()
+    n_steps = max(1, int(np.ceil(span / max_step_s)))
+    return predict_poses(pose, plan, t_from_s, span, n_steps)[-1]
+
+
 def spanning_tree(positions_m, d_up_m: float = D_UP_M) -> dict[int, int]:
     """Parent of each robot in a BFS tree of the sensing graph rooted at the leader (0).
 
@@ -301,6 +339,20 @@ def clearance_m(sigma_i_m: float, sigma_j_m: float, n_sigma: float = 2.0,
     return float(min(n_sigma * (sigma_i_m + sigma_j_m), cap_m))
 
 
+def _halfspace_normals(own_ref_m, nbr_m, own0_m) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, the unit vector from a neighbour's predicted position to the robot's own
+    plan in force (n_samples, 3) and their distance (n_samples,).  Where the two coincide
+    the direction between the positions now is used (then the x axis): any unit vector
+    keeps the half-space rows well defined, and the lower bounds decide what they ask."""
+    diff = np.asarray(own_ref_m, dtype=float) - np.asarray(nbr_m, dtype=float)
+    d_ref = np.linalg.norm(diff, axis=1)
+    now = np.asarray(own0_m, dtype=float) - np.asarray(nbr_m, dtype=float)[0]
+    fallback = now / np.linalg.norm(now) if np.linalg.norm(now) > 1e-6 else np.array([1.0, 0, 0])
+    normals = np.where((d_ref > 1e-6)[:, None], diff / np.maximum(d_ref, 1e-6)[:, None],
+                       fallback)
+    return normals, d_ref
+
+
 def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
                prior_infos_z: dict | None = None, d_comm_m: float = D_UP_M,
                clearance_sigmas: float = 2.0, guard_band_m: float = 0.0) -> list[NeighbourInfo]:
@@ -311,8 +363,9 @@ def local_view(i: int, poses0, plans: dict, inv_noise, parent: dict[int, int],
     (N, N) from planner.gramian.inverse_noise_pairs; ``parent``: connectivity tree
     (:func:`spanning_tree`); ``prior_infos_z``: P~_j^-1 per robot (for the leader's objective
     and the collision clearance, ``clearance_sigmas`` standard deviations, see
-    :func:`clearance_m`); ``guard_band_m``: added to every clearance, the band of a range
-    guard (:attr:`planner.safety.RangeGuard.band_m`) so that plans stay out of it.
+    :func:`clearance_m`); ``guard_band_m``: added to every clearance, the margin a range
+    guard needs (:attr:`planner.safety.RangeGuard.plan_margin_m`) so that plans stay out of
+    its band with the range noise to spare.
     """
     poses0 = np.asarray(poses0, dtype=float)
     d = np.linalg.norm(poses0[:, :3] - poses0[i, :3], axis=1)
@@ -521,9 +574,21 @@ def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of
                   ca.Function("constraints", [c, p_vec], [ca.vertcat(*ineq_single)]))
 
 
-def _constraint_block(own_cols, nbr_cols, h, cfg, clearance):
+def _constraint_block(own_cols, nbr_cols, h, cfg, clearance, halfspace=None):
     """Collision and connectivity constraints to one neighbour, one per sample (>= 0 when
     satisfied): ``d - (yl + L h / 4)`` and ``max(keep_within, d0 - v_sep t_s) - d``.
+
+    ``halfspace`` = (normals, d_ref, inside) (``collision_rule`` "halfspace"): at the samples
+    with ``inside`` 1 (those within ``halfspace_window_s``) the collision row is
+    ``n_s . (p_s - q_s) - (d_ref_s + required) / 2`` instead, n_s the unit vector from the
+    neighbour's predicted sample q_s to the robot's own plan in force at s (``d_ref_s``
+    apart): the robot stays on its side of the plane halfway between the two plans in
+    force, at half the requirement from it.  The neighbour, replanning at the same time
+    from the same two plans, keeps the other half, so the pair keeps the whole requirement
+    whatever both choose (the distance row guarantees it only against the neighbour's old
+    plan, which it may be leaving at that very moment).  The lower bounds of
+    :meth:`PlannerConfig.collision_lower_bounds` are halved for these rows.  Later samples
+    keep the distance row: they are replanned before they are flown.
 
     Per-sample rows keep the Hessian of the Lagrangian sparse (an aggregated soft minimum
     couples every sample with every other one).  Sample 0 is the present, which no decision
@@ -539,7 +604,12 @@ def _constraint_block(own_cols, nbr_cols, h, cfg, clearance):
     required = cfg.collision_m + clearance + cfg.max_closing_speed_m_s * h / 4.0
     t_s = ca.DM(0.5 * np.arange(1, d_all.shape[0])) * h
     allowed = ca.fmax(cfg.keep_within_m, d_all[0] - cfg.separation_speed_m_s * t_s)
-    return [d - required, allowed - d]
+    if halfspace is None:
+        return [d - required, allowed - d]
+    normals, d_ref, inside = halfspace
+    along = sum(normals[1:, k] * (own_cols[k][1:] - nbr_cols[k][1:]) for k in range(3))
+    w = inside[1:]
+    return [w * (along - 0.5 * (d_ref[1:] + required)) + (1 - w) * (d - required), allowed - d]
 
 
 @lru_cache(maxsize=32)
@@ -551,9 +621,13 @@ def _build_local(cfg: PlannerConfig, role: Role, n_slots: int, objective: Object
     par.add("info_scale", 1)
     prior = par.add("prior", KAPPA, KAPPA) if role is Role.FOLLOWER else None
     slots = []
+    inside = par.add("hs_inside", cfg.n_samples) if cfg.collision_rule == "halfspace" else None
     for k in range(n_slots):
         slot = {"active": par.add(f"active{k}", 1), "inv_noise": par.add(f"inv_noise{k}", 1),
                 "clear": par.add(f"clear{k}", 1), "pos": par.add(f"pos{k}", cfg.n_samples, 3)}
+        if cfg.collision_rule == "halfspace":
+            slot["halfspace"] = (par.add(f"normal{k}", cfg.n_samples, 3),
+                                 par.add(f"dref{k}", cfg.n_samples, 1), inside)
         if role is Role.LEADER:
             slot["ref"] = par.add(f"ref{k}", KAPPA)
             slot["phi"] = par.add(f"phi{k}", KAPPA, KAPPA)
@@ -577,7 +651,7 @@ def _build_local(cfg: PlannerConfig, role: Role, n_slots: int, objective: Object
                      for s, pos in zip(slots, nbr_pos)]
         ineq = []
         for s, pos in zip(slots, nbr_pos):
-            ineq += _constraint_block(own_pos, pos, h, cfg, s["clear"])
+            ineq += _constraint_block(own_pos, pos, h, cfg, s["clear"], s.get("halfspace"))
         return infos, ineq
 
     def metric_of(infos, samples):
@@ -783,9 +857,15 @@ class LocalPlanner(_Solver):
         return _build_local(self.cfg, self.role, self.n_slots, self.objective)
 
     def parameters(self, t0_s: float, horizon_s: float, own_pose0, own_prior_info_z,
-                   neighbours: Sequence[NeighbourInfo]) -> tuple[dict, np.ndarray]:
-        """Named parameter values and constraint lower bounds of one solve (validated)."""
+                   neighbours: Sequence[NeighbourInfo],
+                   own_plan: InputSpline | None | object = IN_FORCE) -> tuple[dict, np.ndarray]:
+        """Named parameter values and constraint lower bounds of one solve (validated).
+
+        ``own_plan``: the robot's plan in force as its neighbours know it (the half-space
+        collision rows are built from it); default :attr:`current`, None: hovering."""
         cfg = self.cfg
+        if own_plan is IN_FORCE:
+            own_plan = self.current
         if not (np.isfinite(horizon_s) and horizon_s > 0):
             raise ValueError(f"horizon_s: must be finite and > 0, got {horizon_s!r}")
         pose0 = _check_finite("own_pose0", own_pose0, (KAPPA,))
@@ -799,6 +879,12 @@ class LocalPlanner(_Solver):
         lbg = []
         n_con = cfg.n_samples - 1
         far = np.tile(pose0[:3] + np.array([1e3, 0.0, 0.0]), (cfg.n_samples, 1))
+        halfspace = cfg.collision_rule == "halfspace"
+        if halfspace:
+            own_ref = predict_poses(pose0, own_plan, t0_s, horizon_s, cfg.n_steps)[:, :3]
+            t_rel = 0.5 * (horizon_s / cfg.n_steps) * np.arange(cfg.n_samples)
+            inside = (t_rel <= cfg.halfspace_window_s + 1e-9).astype(float)
+            values["hs_inside"] = inside
         for k in range(self.n_slots):
             if k < len(neighbours):
                 nb = neighbours[k]
@@ -813,7 +899,12 @@ class LocalPlanner(_Solver):
                 values.update({f"active{k}": 1.0, f"inv_noise{k}": inv_noise,
                                f"clear{k}": clear, f"pos{k}": poses[:, :3]})
                 d0 = float(np.linalg.norm(poses[0, :3] - pose0[:3]))
-                lbg += list(cfg.collision_lower_bounds(d0, clear, horizon_s))
+                lb = cfg.collision_lower_bounds(d0, clear, horizon_s)
+                if halfspace:
+                    normals, d_ref = _halfspace_normals(own_ref, poses[:, :3], pose0[:3])
+                    values.update({f"normal{k}": normals, f"dref{k}": d_ref})
+                    lb = lb * (1.0 - 0.5 * inside[1:])   # each end keeps half (_constraint_block)
+                lbg += list(lb)
                 lbg += [0.0 if nb.tree_edge else -np.inf] * n_con
                 if self.role is Role.LEADER:
                     prior_j = np.eye(KAPPA) * 0.0 if nb.prior_info_z is None else \
@@ -823,6 +914,9 @@ class LocalPlanner(_Solver):
             else:
                 values.update({f"active{k}": 0.0, f"inv_noise{k}": 0.0, f"clear{k}": 0.0,
                                f"pos{k}": far})
+                if halfspace:
+                    values.update({f"normal{k}": np.tile([1.0, 0.0, 0.0], (cfg.n_samples, 1)),
+                                   f"dref{k}": np.zeros(cfg.n_samples)})
                 lbg += [-np.inf] * (2 * n_con)
                 if self.role is Role.LEADER:
                     values.update({f"ref{k}": np.zeros(KAPPA), f"phi{k}": np.eye(KAPPA),
@@ -832,12 +926,13 @@ class LocalPlanner(_Solver):
     def metric(self, control_points, t0_s, horizon_s, own_pose0, own_prior_info_z,
                neighbours) -> float:
         """The objective's metric (to be maximized) of given control points (4, N)."""
-        values, _ = self.parameters(t0_s, horizon_s, own_pose0, own_prior_info_z, neighbours)
+        values, _ = self.parameters(t0_s, horizon_s, own_pose0, own_prior_info_z, neighbours,
+                                    None)
         return float(self.built.objective_fn(_flat(control_points), self.built.params.pack(values)))
 
     def solve(self, t0_s: float, horizon_s: float, own_pose0, own_prior_info_z,
               neighbours: Sequence[NeighbourInfo], initial: InputSpline | None = None,
-              warm: bool = True) -> PlanResult:
+              warm: bool = True, own_plan: InputSpline | None | object = IN_FORCE) -> PlanResult:
         """Solve robot i's Problem 1 over [t0, t0 + horizon] in the leader frame at t0.
 
         ``own_pose0``: (4,) own pose at t0 in that frame (x_hat_i; zeros for the leader).
@@ -847,8 +942,10 @@ class LocalPlanner(_Solver):
         kept from growing, then, if that is infeasible too, without tree edges; the result's
         message says which.  A failed solve keeps the plan in force unless it is unsafe
         (:meth:`_kept_plan_unsafe`): then the plan becomes zero inputs (braking).
+        ``own_plan``: the plan in force as the neighbours know it (:meth:`parameters`).
         """
-        values, lbg = self.parameters(t0_s, horizon_s, own_pose0, own_prior_info_z, neighbours)
+        values, lbg = self.parameters(t0_s, horizon_s, own_pose0, own_prior_info_z, neighbours,
+                                      own_plan)
         guess = initial if initial is not None else self.current
         x0 = _flat(_initial_guess(self.cfg, t0_s, horizon_s, guess))
         p = self._scaled(self.built, x0, values)

@@ -69,10 +69,20 @@ class RangeGuard:
 
     @property
     def band_m(self) -> float:
-        """Margin of the threshold over yl (m); planners keep their plans out of it, so
-        that only a surprise (an estimate wrong by more than the planner's clearance) trips
-        the guard."""
+        """Margin of the threshold over yl (m); planners keep their plans out of it with
+        the range noise to spare (:attr:`plan_margin_m`)."""
         return self.n_sigma * self.range_sigma_m + self.max_closing_speed_m_s * self.latency_s
+
+    @property
+    def plan_margin_m(self) -> float:
+        """Clearance over yl that planners keep besides their estimates' (m): the band plus
+        another ``n_sigma sigma_r``.  A plan at the band's edge alone puts the true distance
+        at the threshold, where the range noise trips the guard at about every other sample
+        (and a pair parked at the plan's optimum brakes for good); with the extra noise
+        margin a directed range at the plan's closest approach falls below the threshold
+        with probability Phi(-n_sigma) (1.3e-3 for 3 sigma), so again only a surprise
+        (an estimate wrong by more than its clearance) trips the guard."""
+        return self.band_m + self.n_sigma * self.range_sigma_m
 
     @property
     def threshold_m(self) -> float:

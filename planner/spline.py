@@ -18,6 +18,7 @@ from scipy.interpolate import BSpline
 
 __all__ = [
     "DEFAULT_DEGREE",
+    "PlanSequence",
     "clamped_uniform_knots",
     "basis_matrix",
     "InputSpline",
@@ -173,3 +174,49 @@ class InputSpline:
             ctrl = np.clip(ctrl, -np.inf if u_low is None else u_low,
                            np.inf if u_up is None else u_up)
         return InputSpline(t_start_s, duration_s, ctrl, self.degree)
+
+
+@dataclass(frozen=True)
+class PlanSequence:
+    """Plans that take over from one another: each is in force from its own start until the
+    next one's (before the first, the first clamped; after the last's end, its last value).
+
+    A daemon publishes a plan before it starts (it starts when the solve's deadline is up,
+    so that the plan was made from where the vehicle will be then), so a neighbour's motion
+    up to that start is its previous plan's: predictions over such a span use both.
+    ``plans``: ordered by start time, at least one.
+    """
+
+    plans: tuple
+
+    def __post_init__(self) -> None:
+        if not self.plans:
+            raise ValueError("PlanSequence: at least one plan")
+        starts = [p.t_start_s for p in self.plans]
+        if any(b < a for a, b in zip(starts, starts[1:])):
+            raise ValueError(f"PlanSequence: plans must be ordered by start time, got {starts}")
+
+    @property
+    def t_start_s(self) -> float:
+        return self.plans[0].t_start_s
+
+    @property
+    def t_end_s(self) -> float:
+        return self.plans[-1].t_end_s
+
+    def evaluate_clamped(self, times_s) -> np.ndarray:
+        """Inputs (S, 4) at absolute times, each from the plan in force then."""
+        t = np.atleast_1d(np.asarray(times_s, dtype=float))
+        starts = np.array([p.t_start_s for p in self.plans])
+        which = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.plans) - 1)
+        out = np.empty((t.size, self.plans[0].control_points.shape[0]))
+        for k, plan in enumerate(self.plans):
+            sel = which == k
+            if np.any(sel):
+                out[sel] = plan.evaluate_clamped(t[sel])
+        return out
+
+    def zoh_inputs(self, dt_s: float, n_steps: int, t0_s: float | None = None) -> np.ndarray:
+        """As :meth:`InputSpline.zoh_inputs`, each step's midpoint from the plan in force."""
+        t0 = self.t_start_s if t0_s is None else t0_s
+        return self.evaluate_clamped(t0 + (np.arange(n_steps) + 0.5) * dt_s)

@@ -173,7 +173,7 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
     central = metric == "lambda_min"
     guarded = metric != "random" and cfg.range_guard
     guard = RangeGuard(pc.collision_m, float(np.sqrt(cfg.r_m2)), pc.max_closing_speed_m_s, ts)
-    band = guard.band_m if guarded else 0.0
+    band = guard.plan_margin_m if guarded else 0.0
     monitors = {i: RangeGuardMonitor(guard) for i in range(n)}
     if central:
         ekf = CentralizedEKF(n, x0_hat, config=est)

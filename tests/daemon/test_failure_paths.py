@@ -191,7 +191,7 @@ def flying_with(rig, planner_class, name):
     planner = planner_class(cfg.planner.planner_config(), Role.FOLLOWER, 1,
                             cfg.planner.objective_enum)
     d = rig.daemon(2, cfg, veh, name, planner=planner)
-    assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0)
+    assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0), d.counters()
     return veh, leader, observer, planner, d
 
 
@@ -204,7 +204,7 @@ def test_failed_solves_keep_the_last_plan_while_valid_then_brake_hold_and_stop(r
     # once the worker is idle
     assert d.worker.wait_idle(30.0)
     time.sleep(0.2)            # the loop takes the result at its next tick
-    first = d.plan
+    first = d.last_accepted_plan   # in force once its start has come (it may be pending)
     ok = wait(lambda: (leader.twist() or True)
               and d.counters().get("solve.failed", 0) >= 1, 30.0)
     assert ok, (d.mode, d.counters(), d.plan, time.time())
@@ -226,6 +226,56 @@ def test_failed_solves_keep_the_last_plan_while_valid_then_brake_hold_and_stop(r
     assert d.link.telemetry().stream == "idle"
     st = observer.latest_statuses()[2]
     assert st.mode is Mode.HOLDING and not st.health & Health.PLAN_VALID
+
+
+class InjectedLatency(LocalPlanner):
+    """The real planner, each solve followed by ``delay_s`` of waiting (a slow, loaded
+    machine); records when each solve was called, for which start time, from which pose."""
+
+    delay_s = 0.8
+    daemon = None            # set by the test: then each call also records its estimate
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.calls: list[tuple[float, float, np.ndarray, tuple | None]] = []
+
+    def solve(self, t0_s, horizon_s, own_pose0, *args, **kw):
+        est = None if self.daemon is None else self.daemon._est
+        self.calls.append((time.time(), float(t0_s), np.array(own_pose0, dtype=float), est))
+        res = super().solve(t0_s, horizon_s, own_pose0, *args, **kw)
+        time.sleep(self.delay_s)
+        return res
+
+
+def test_a_slow_solve_plans_from_where_the_vehicle_will_be_when_its_plan_starts(rig):
+    """Solves take ~1 s: each plan starts when its solve is expected back, and is made from
+    the pose the plan in force reaches by then.  The leader hovers at the origin, so the
+    leader frame is the world frame and the follower's estimate is dead reckoning from the
+    true start: the pose handed to the planner is the truth at the plan's start up to the
+    estimate's own error then (its position error, plus its yaw error turning the path
+    flown since: |e_yaw| x the distance) and one tick of motion at top speed
+    (sqrt(3) m/s x Ts: the command and telemetry timing); without the look-ahead it would
+    miss by the ~1 m the vehicle flies during the solve."""
+    veh, leader, observer, planner, d = flying_with(rig, InjectedLatency, "latency")
+    planner.daemon = d
+    n0 = len(planner.calls)
+    assert wait(lambda: (leader.twist() or True) and len(planner.calls) >= n0 + 4
+                and time.time() > planner.calls[n0 + 2][1] + 0.2, 40.0), planner.calls
+    called0, t00, _, _ = planner.calls[0]
+    assert abs(t00 - called0) < 0.1          # no latency measured yet: the first starts at once
+    tick = 3 ** 0.5 * d.config.estimation.ts_s
+    moved = []
+    for called, t0, pose0, (t_est, x_hat, _) in planner.calls[n0:n0 + 3]:
+        assert t0 - called >= planner.delay_s, (t0, called)   # starts after the latency
+        truth = veh.pose_at(t0)
+        e = x_hat - veh.pose_at(t_est)
+        yaw_error = abs(np.angle(np.exp(1j * e[3])))
+        bound = (np.linalg.norm(e[:3]) + yaw_error * np.linalg.norm(pose0[:3] - x_hat[:3])
+                 + tick)
+        assert np.linalg.norm(pose0[:3] - truth[:3]) < bound, (pose0, truth, e)
+        moved.append(float(np.linalg.norm(veh.pose_at(called)[:3] - truth[:3])))
+    # without the look-ahead the planner would have started from where the vehicle was
+    assert min(moved) > 0.5, moved
 
 
 class InjectedBraking(LocalPlanner):
@@ -283,7 +333,7 @@ def test_a_late_braking_plan_is_still_flown(rig):
     planner = InjectedBraking(cfg.planner.planner_config(), Role.FOLLOWER, 1,
                               cfg.planner.objective_enum)
     d = rig.daemon(2, cfg, veh, "lbrk", planner=planner)
-    assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0)
+    assert wait(lambda: (leader.twist() or True) and d.plan is not None, 30.0), d.counters()
     planner.delay_s = cfg.planner.deadline_s + 0.3
     planner.braking = True
     assert wait(lambda: (leader.twist() or True)
@@ -353,7 +403,7 @@ def test_fixed_tf_stops_replanning_flies_the_final_plan_to_tf_then_brakes(rig):
                           "replan_period_s": 1.0})
     d = rig.daemon(2, cfg, veh, "fixedtf")
     assert wait(lambda: (leader.twist() or True) and d._plan_is_final, 30.0)
-    final = d.plan
+    final = d.last_accepted_plan     # it may not have started yet
     t_f = d._mission_start_s + 6.0
     assert final is not None and abs(final.t_end_s - t_f) < 1e-6   # every plan ends at tf
     pump(leader.twist, 0.5)

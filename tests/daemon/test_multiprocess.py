@@ -47,6 +47,14 @@ def start_daemon(vid, cfg_path, vehicle, swarm, hub, tmp_path):
     return proc, stats
 
 
+def _modes_and_counters(observer) -> str:
+    """What a failure message needs to tell why a vehicle was not flying its plan."""
+    return json.dumps({v: {"mode": st.mode.value,
+                           **{k: c for k, c in st.counters.items()
+                              if k.startswith(("guard", "plan", "solve", "clock", "stream"))}}
+                       for v, st in observer.latest_statuses().items()})
+
+
 def estimate_errors(observer, vehicles):
     out = {}
     for vid, st in observer.latest_states().items():
@@ -116,8 +124,9 @@ def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig)
             true0 = leader_frame(TRUE_POSES[1], TRUE_POSES[v])
             assert np.linalg.norm(np.asarray(X0[v][:3]) - true0[:3]) > 0.4
         flying = (Mode.RUNNING, Mode.DEGRADED)
-        assert observer.wait_until(lambda: all(observer.latest_statuses()[v].mode in flying
-                                               for v in ids), 30.0), observer.latest_statuses()
+        if not observer.wait_until(lambda: all(observer.latest_statuses()[v].mode in flying
+                                               for v in ids), 30.0):
+            pytest.fail(f"not flying: {_modes_and_counters(observer)}")
         for vid in ids:
             st = observer.latest_statuses()[vid]
             # neighbours: fresh and within Du of the estimate (vehicles move: a subset)
@@ -129,8 +138,9 @@ def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig)
         assert status.returncode == 0, status.stderr
         rows = {r["vehicle_id"]: r for r in json.loads(status.stdout)["vehicles"]}
         assert set(ids) <= set(rows)
-        assert all(rows[i]["alive"] and rows[i]["mode"] in ("running", "degraded", "waiting")
-                   for i in ids), rows
+        if not all(rows[i]["alive"] and rows[i]["mode"] in ("running", "degraded", "waiting")
+                   for i in ids):
+            pytest.fail(f"modes: {json.dumps(rows)}\n{_modes_and_counters(observer)}")
         assert all(rows[i]["rates_hz"]["state"] > 5 for i in ids if i != 1), rows
         # SIGTERM (SIGINT for vehicle 2): zero velocity, stream stopped, token withdrawn, exit 0
         for i in ids:

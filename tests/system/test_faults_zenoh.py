@@ -29,7 +29,7 @@ import math
 import numpy as np
 import pytest
 
-from planner.config import SafetySection
+from planner.config import PlanningSection, SafetySection
 from sim.faults import check_faults, daemon_spec, fault_spec, parse_fault
 from sim.runner import RunConfig, SitlRun
 
@@ -43,6 +43,8 @@ SPECS = ("zenoh-drop:share=0.3,keys=plan|state,vehicle=2",
          "zenoh-reorder:share=0.3,keys=state,vehicle=3",
          f"zenoh-drop:share={RX_SHARE:g},keys=twist|plan,vehicle=3,from=1")
 DURATION_S = 8.0
+D_UP_M = PlanningSection().d_up_m
+_OUT: dict = {}      # the module's run directory (the fixture's)
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +53,17 @@ def zenoh_run(tmp_path_factory):
     cfg = RunConfig(duration_s=DURATION_S, seed=0, out_dir=str(out),
                     faults=tuple(parse_fault(s) for s in SPECS))
     res = SitlRun(cfg).run()
+    _OUT["dir"] = out
     return (res, json.loads((out / "faults.json").read_text()),
             json.loads((out / "plans.json").read_text()))
+
+
+def _true_distance_m(res, a: int, b: int, t_run_s: float) -> float:
+    """True distance of vehicles a and b at ``t_run_s`` after the hand-over."""
+    rec = np.load(_OUT["dir"] / "recording.npz")
+    tt, tq = rec["truth_t"], rec["truth_poses"]
+    k = min(int(np.searchsorted(tt, float(rec["t_handover"]) + t_run_s)), len(tt) - 1)
+    return float(np.linalg.norm(tq[k, a - 1, :3] - tq[k, b - 1, :3]))
 
 
 def _c(faults, vid, name):
@@ -80,10 +91,15 @@ def test_the_swarm_keeps_planning_with_dropped_delayed_and_reordered_messages(ze
         assert all(e[1] in ("running", "degraded", "braking") for e in
                    faults["daemon_status"][str(vid)] if 0.5 <= e[0] < DURATION_S - TS)
         # a neighbour with 30 % of its 20 Hz states lost is never absent: that needs 20 in
-        # a row lost (1 s = neighbour_timeout_s), p = 0.3^20
-        others = {1, 2, 3} - {vid}
-        assert all(set(e[2]) == others for e in faults["daemon_status"][str(vid)]
-                   if e[0] >= 0.5), faults["daemon_status"][str(vid)]
+        # a row lost (1 s = neighbour_timeout_s), p = 0.3^20; "neighbour": within Du, with
+        # 1 m to spare for the estimates (two followers are not kept within Du of each
+        # other, only of the leader: the connectivity tree's edges)
+        for e in faults["daemon_status"][str(vid)]:
+            if e[0] < 0.5:
+                continue
+            near = {j for j in {1, 2, 3} - {vid}
+                    if _true_distance_m(res, vid, j, e[0]) < D_UP_M - 1.0}
+            assert near <= set(e[2]), (e, near, faults["daemon_status"][str(vid)])
     assert res.record["min_distance_m"] >= 1.0
 
 

@@ -100,9 +100,11 @@ def test_a_restarted_daemon_rejoins_with_an_honest_estimate_and_no_command_jump(
     e0 = x0 - _leader_frame(tt, tq, t0 + th, 3)
     assert e0[:3] @ np.linalg.solve(P0[:3, :3], e0[:3]) < chi2.ppf(0.999, 3), (e0, P0)
     assert math.sqrt(max(np.linalg.eigvalsh(P0[:3, :3]))) <= JOIN_MAX_SIGMA_M + 0.05
-    # a hovering vehicle's yaw is not observable from ranges: the daemon probed (0.5 m/s
-    # forward and back): the fix's yaw is inside its own sigma
-    assert stats.get("join.probes") == 1, stats
+    # a hovering vehicle's yaw is observable from ranges only if its neighbours move
+    # enough during the window; otherwise the daemon probed (0.5 m/s forward and back,
+    # once at most): either way the fix's yaw is inside its own sigma
+    assert stats.get("join.probes", 0) <= 1, {k: v for k, v in stats.items()
+                                              if k.startswith("join")}
     assert P0[3, 3] < YAW_UNINFORMED_VAR                  # the probe said something
     assert abs(e0[3]) < 3.5 * math.sqrt(P0[3, 3]), (e0, P0[3, 3])
     # at the end: consistent and below 1 m

@@ -133,3 +133,38 @@ def test_spline_rejects_bad_input():
         spline.InputSpline(0.0, 1.0, np.zeros((4, 6))).evaluate(1.5)
     with pytest.raises(ValueError, match="u_low"):
         spline.control_point_bounds(6, 1.0, -1.0)
+
+
+def test_plan_sequence_takes_each_plan_from_its_start():
+    first = spline.InputSpline(0.0, 4.0, np.full((4, 6), 0.5))
+    second = spline.InputSpline(1.0, 4.0, np.full((4, 6), -0.25))
+    seq = spline.PlanSequence((first, second))
+    u = seq.evaluate_clamped([-1.0, 0.5, 0.999, 1.0, 3.0, 9.0])
+    np.testing.assert_allclose(u[:, 0], [0.5, 0.5, 0.5, -0.25, -0.25, -0.25])
+    # ZOH midpoints: steps of 0.5 s from 0 -> mids 0.25, 0.75 (first), 1.25, 1.75 (second)
+    np.testing.assert_allclose(seq.zoh_inputs(0.5, 4, 0.0)[:, 1], [0.5, 0.5, -0.25, -0.25])
+    with pytest.raises(ValueError):
+        spline.PlanSequence((second, first))
+    with pytest.raises(ValueError):
+        spline.PlanSequence(())
+
+
+def test_advance_pose_flies_a_plan_from_one_time_to_another():
+    from planner.optimize import advance_pose
+    # body velocity (1, 0, 0) at yaw pi/2, no yaw rate: 2 s along +y
+    ctrl = np.zeros((4, 6))
+    ctrl[0] = 1.0
+    plan = spline.InputSpline(0.0, 10.0, ctrl)
+    pose = advance_pose(np.array([1.0, 0.0, 0.5, np.pi / 2]), plan, 3.0, 5.0)
+    np.testing.assert_allclose(pose, [1.0, 2.0, 0.5, np.pi / 2], atol=1e-12)
+    # no plan: hovering; no time: unchanged
+    p0 = np.array([1.0, 2.0, 3.0, 0.1])
+    np.testing.assert_allclose(advance_pose(p0, None, 0.0, 7.0), p0)
+    np.testing.assert_allclose(advance_pose(p0, plan, 5.0, 5.0), p0)
+    # with a yaw rate: the ZOH step integrates constant inputs exactly (test above)
+    ctrl[3] = 0.5
+    turning = spline.InputSpline(0.0, 10.0, ctrl)
+    end = advance_pose(np.zeros(4), turning, 0.0, 2.0, max_step_s=0.01)
+    # constant body speed 1 and yaw rate 0.5: a circle of radius 2 through the origin
+    np.testing.assert_allclose(end[:2], [2.0 * np.sin(1.0), 2.0 * (1 - np.cos(1.0))], atol=1e-9)
+    assert end[3] == pytest.approx(1.0)

@@ -404,3 +404,48 @@ def test_a_plan_holding_its_tree_edge_at_keep_within_is_flown_on_after_a_timeout
     res = hurried.solve(1.0, TF - 1.0, later, priors[1], parent)
     assert res.status is op.SolveStatus.TIMEOUT
     assert res.kept_previous and res.plan is first.plan, res.message
+
+
+def _jacobi_pair(seed, rule, window_s=3.0):
+    """Followers 1 and 2 of ``scenario(seed)`` re-plan at the same time, each against the
+    other's old plan (a Jacobi update: what the daemons do); returns the new plans' distance
+    on a grid ten times finer than the optimizer's within the window, the times, the
+    distance now and the pair's clearance."""
+    cfg = replace(CFG, collision_rule=rule, halfspace_window_s=window_s)
+    q, plans = scenario(seed)
+    inv = gm.inverse_noise_pairs(R_INTENSITY, 3)
+    parent = op.spanning_tree(q[:, :3])
+    priors = {j: gm.prior_info_z(P0, q[j, 3]) for j in range(1, 3)}
+    new, clear = {}, 0.0
+    for i in (1, 2):
+        nbrs = op.local_view(i, q, plans, inv, parent, priors)
+        planner = op.LocalPlanner(cfg, op.Role.FOLLOWER, 2, op.Objective.SAME)
+        res = planner.solve(0.0, TF, q[i], priors[i], nbrs, initial=plans[i], warm=False,
+                            own_plan=plans[i])
+        assert res.status.accepted, (seed, rule, res.message)
+        new[i] = res.plan
+        clear = next(nb.clearance_m for nb in nbrs if nb.vehicle_id == 3 - i)
+    k_fine = CFG.n_steps * 10
+    t = np.linspace(0.0, TF, 2 * k_fine + 1)
+    a = op.predict_poses(q[1], new[1], 0.0, TF, k_fine)[:, :3]
+    b = op.predict_poses(q[2], new[2], 0.0, TF, k_fine)[:, :3]
+    inside = t <= window_s
+    d0 = float(np.linalg.norm(q[1, :3] - q[2, :3]))
+    return np.linalg.norm(a - b, axis=1)[inside], t[inside], d0, clear
+
+
+def test_halfspace_rule_keeps_pairs_apart_when_both_replan_at_once():
+    """The distance rule keeps yl from the neighbour's old plan, which the neighbour is
+    leaving at that very moment: in seed 2 the two new plans come within 0.54 m.  The
+    half-space rule keeps each robot on its side of the plane between the two old plans at
+    half the requirement, so the new pair keeps the whole of it on a 10x finer grid: yl +
+    clearance, or, for a pair found closer, its distance now growing at v_sep (the
+    sampling margin L h/4 covers the instants between samples)."""
+    d, _, _, clear = _jacobi_pair(2, "distance")
+    assert d.min() < CFG.collision_m
+    h = TF / CFG.n_steps
+    for seed in range(8):
+        d, t, d0, clear = _jacobi_pair(seed, "halfspace")
+        bound = np.minimum(CFG.collision_m + clear,
+                           d0 + CFG.separation_speed_m_s * t - CFG.max_closing_speed_m_s * h / 4)
+        assert np.all(d >= bound - 1e-3), (seed, float(np.min(d - bound)))

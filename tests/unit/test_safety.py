@@ -21,6 +21,20 @@ def test_threshold_is_yl_plus_noise_margin_plus_one_period_of_closing():
     assert GUARD.threshold_m == pytest.approx(1.0 + GUARD.band_m)
 
 
+def test_a_pair_at_the_plans_closest_approach_rarely_trips_the_guard():
+    """Plans keep yl + plan_margin_m: a pair exactly there measures below the threshold
+    with probability Phi(-3) = 1.35e-3 per range; with the band alone it would be 1/2."""
+    assert GUARD.plan_margin_m == pytest.approx(GUARD.band_m + 3.0 * SIGMA)
+    rng = np.random.default_rng(0)
+    n = 200_000
+    at_margin = 1.0 + GUARD.plan_margin_m + rng.normal(0.0, SIGMA, n)
+    at_band = 1.0 + GUARD.band_m + rng.normal(0.0, SIGMA, n)
+    p_margin = np.mean(at_margin < GUARD.threshold_m)
+    # binomial standard error at p = 1.35e-3 and n = 2e5: 8e-5; four of them
+    assert abs(p_margin - 1.35e-3) < 3.3e-4
+    assert np.mean(at_band < GUARD.threshold_m) == pytest.approx(0.5, abs=0.005)
+
+
 @pytest.mark.parametrize("field, value", [("collision_m", 0.0), ("range_sigma_m", -0.1),
                                           ("latency_s", float("nan")),
                                           ("max_closing_speed_m_s", float("inf"))])
