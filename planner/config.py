@@ -174,9 +174,11 @@ class PlanningSection:
     d_up_m: float = D_UP_M             # paper Du = 7 m
     collision_m: float = 1.0           # yl
     keep_within_m: float = D_LOW_M
-    # daemons replan at once (Jacobi): "halfspace" keeps pairs apart whatever both choose,
-    # over the next T_r + solve deadline (planner.optimize.PlannerConfig, docs/math.md)
-    collision_rule: str = "halfspace"
+    # "distance" (the paper's rule) or "halfspace": consistent when neighbours re-plan at
+    # once (Jacobi), over the next T_r + solve deadline (planner.optimize.PlannerConfig,
+    # docs/math.md); not the default: in one SITL run (tests/system/test_faults_clock.py)
+    # it let a pair close to 1.85 m where "distance" kept 4.2 m, cause not found yet
+    collision_rule: str = "distance"
     horizon_mode: str = "receding"     # or "fixed_tf" (the paper's fixed final time)
     horizon_s: float = 15.0            # paper tf = 15 s; receding: T_h
     replan_period_s: float = 1.0       # T_r

@@ -56,6 +56,11 @@ _MAX_CATCHUP_STEPS = 20
 #: lockstep: wall time a tick waits for a neighbour's acknowledgement of the previous step
 #: (and the messages it names) before it goes on without them (counted)
 LOCKSTEP_PEER_TIMEOUT_S = 30.0
+#: ranges kept for the EKF ahead of its time (the newest; more are counted as dropped)
+RANGE_BUFFER_MAX = 1000
+#: range guard: while it brakes, a plan whose velocity is within this angle of the line of
+#: sight away from every neighbour that tripped it flies (Daemon._separating)
+SEPARATING_CONE_DEG = 60.0
 #: lockstep: acknowledgements kept per neighbour (the newest steps)
 _ACKS_KEPT = 64
 #: lockstep: wall time a tick waits for the solve it submitted (the IPOPT cap bounds it)
@@ -291,6 +296,13 @@ class Daemon:
         self._guard = RangeGuardMonitor(guard) if sf.range_guard else None
         self._guard_band_m = guard.plan_margin_m if sf.range_guard else 0.0
         self._guard_brake = False
+        # the guard's separating release (_separating): who tripped it, their estimated
+        # positions, and the ranges when the release began
+        self._guard_tripped: tuple[int, ...] = ()
+        self._guard_fresh: dict[int, float] = {}
+        self._nbr_positions: dict[int, np.ndarray] = {}
+        self._release_ranges: dict[int, float] | None = None
+        self._release_blocked = False
         self._floor = sf.altitude_floor()          # None: off (safety.floor_m = 0)
         self._floor_alt_m: float | None = None     # own height above home this tick (fresh)
         self._own_ranges: dict[int, tuple[float, float]] = {}   # peer id -> (t, range m)
@@ -814,6 +826,10 @@ class Daemon:
             self._estimate(now, u_own)
         nbr_states = self._fresh_states(now)
         neighbours = self._neighbour_set(now, nbr_states)
+        self._nbr_positions = {j: np.asarray(st.x_hat[:3], dtype=float)
+                               for j, st in nbr_states.items()}
+        if not self.is_leader:
+            self._nbr_positions[self.config.swarm.leader_id] = np.zeros(3)
         self._neighbours = tuple(sorted(neighbours))
         self._collect_solve(now)
         self._promote_pending(now)
@@ -885,11 +901,22 @@ class Daemon:
                 self._note_own_range(r)
 
     def _note_own_range(self, r) -> None:
-        """Keep the latest range this vehicle measured to each peer (for the guard)."""
-        if r.measurer_id == self.vehicle_id and r.peer_id in self.config.swarm.vehicle_ids:
-            old = self._own_ranges.get(r.peer_id)
+        """Keep the latest range of each pair this vehicle is part of (for the guard),
+        whichever end measured it: a two-way ranging radio gives the distance to the
+        initiator only, which publishes it (sim.radio_model: the lower id), and a guard on
+        the vehicle's own measurements left the other end of every pair without one (in
+        the 8-vehicle soak the higher-id vehicle of each pair flew on at 0.6-1.5 m/s while
+        only the lower one braked; closest approach 0.48 m)."""
+        if self.vehicle_id == r.measurer_id:
+            other = r.peer_id
+        elif self.vehicle_id == r.peer_id:
+            other = r.measurer_id
+        else:
+            return
+        if other in self.config.swarm.vehicle_ids and other != self.vehicle_id:
+            old = self._own_ranges.get(other)
             if old is None or r.t_s >= old[0]:
-                self._own_ranges[r.peer_id] = (float(r.t_s), float(r.distance_m))
+                self._own_ranges[other] = (float(r.t_s), float(r.distance_m))
 
     def _estimate(self, now: float, u_own: np.ndarray) -> None:
         ts = self.config.estimation.ts_s
@@ -1055,7 +1082,9 @@ class Daemon:
                     use.append(r)
                 else:
                     keep.append(r)
-            self._range_buf = keep[-1000:]
+            if len(keep) > RANGE_BUFFER_MAX:
+                self._counters["range.dropped.buffer_full"] += len(keep) - RANGE_BUFFER_MAX
+            self._range_buf = keep[-RANGE_BUFFER_MAX:]
             for r in sorted(use, key=lambda r: (r.t_s, r.measurer_id, r.peer_id)):
                 other = r.peer_id if r.measurer_id == self.vehicle_id else r.measurer_id
                 j = self.config.swarm.index_of(other)
@@ -1137,7 +1166,9 @@ class Daemon:
                 use.append(r)
             else:
                 keep.append(r)
-        self._range_buf = keep[-1000:]
+        if len(keep) > RANGE_BUFFER_MAX:     # ahead of the filter for long: counted, not silent
+            self._counters["range.dropped.buffer_full"] += len(keep) - RANGE_BUFFER_MAX
+        self._range_buf = keep[-RANGE_BUFFER_MAX:]
         if not use:
             return
         use.sort(key=lambda r: (r.t_s, r.measurer_id, r.peer_id))   # arrival order is not ours
@@ -1473,10 +1504,54 @@ class Daemon:
         action = self._guard.step(now, fresh)
         self._counters["guard.trips"] += self._guard.n_trips - trips
         self._guard_brake = action.brake
+        self._guard_tripped, self._guard_fresh = action.tripped, fresh
+        if not action.brake:
+            self._release_ranges, self._release_blocked = None, False
         if action.replan and not self._plan_is_final:
             self._counters["guard.replans"] += 1
             self._next_replan_s = min(self._next_replan_s, now)
             self._guard.plan_replaced(now)
+
+    def _separating(self, u_body: np.ndarray) -> bool:
+        """While the guard brakes: may the plan's command ``u_body`` fly?  Only if it moves
+        this vehicle away from every neighbour that tripped the guard: the velocity, turned
+        into the leader frame by the estimated yaw, within SEPARATING_CONE_DEG of the
+        estimated line of sight away from it, and no such neighbour's range has shrunk by
+        more than 3 sigma_r since the release began (then the estimates' bearing is wrong:
+        braked until the guard clears)."""
+        if self._release_blocked or not self._guard_tripped:
+            return False
+        if self.is_leader:
+            me, yaw = np.zeros(3), 0.0
+        else:
+            est = self._est
+            if est is None:
+                return False
+            me, yaw = np.asarray(est[1][:3], dtype=float), float(est[1][3])
+        c, s = math.cos(yaw), math.sin(yaw)
+        v = np.array([c * u_body[0] - s * u_body[1], s * u_body[0] + c * u_body[1], u_body[2]])
+        speed = float(np.linalg.norm(v))
+        if speed < 1e-3:
+            return False
+        if self._release_ranges is None:
+            self._release_ranges = {j: self._guard_fresh.get(j, math.nan)
+                                    for j in self._guard_tripped}
+        sigma = math.sqrt(self.config.estimation.r_m2)
+        cos_cone = math.cos(math.radians(SEPARATING_CONE_DEG))
+        for j in self._guard_tripped:
+            start, latest = self._release_ranges.get(j, math.nan), self._guard_fresh.get(j)
+            if latest is not None and math.isfinite(start) and latest < start - 3.0 * sigma:
+                self._release_blocked = True
+                self._counters["guard.release_blocked"] += 1
+                return False
+            other = self._nbr_positions.get(j)
+            if other is None:
+                return False
+            los = me - other
+            dist = float(np.linalg.norm(los))
+            if dist < 1e-6 or float(v @ los) < cos_cone * speed * dist:
+                return False
+        return True
 
     def plan_valid(self, now: float) -> bool:
         """Own plan in force at ``now``: inside its domain and, unless it is the final plan
@@ -1530,6 +1605,16 @@ class Daemon:
             return
         if self.plan_valid(now):
             self._expired_since = None
+            if self._guard_brake and have_neighbours:
+                u = np.clip(self.plan.evaluate(now)[0], self.config.planner.u_low,
+                            self.config.planner.u_up)
+                if self._separating(u):
+                    # the plan takes this vehicle away from whoever tripped the guard: fly
+                    # it (a pair parked below the threshold stayed braked for good)
+                    self._counters["guard.separating_ticks"] += 1
+                    self._mode = Mode.DEGRADED
+                    self._send(u, now)
+                    return
             if self._guard_brake:
                 # a measured range below the guard's threshold: zero velocity, whatever the
                 # plan says, until the range clears (a replan has been brought forward)

@@ -121,7 +121,8 @@ class RangeGuardMonitor:
     Known limit: a pair whose true distance is within ``n_sigma sigma_r`` below the
     threshold measures below it almost always, so both ends stay braked (safe, but stuck)
     until an estimate-based plan is allowed to fly; the guard keeps the pair above yl, it
-    does not promise progress.
+    does not promise progress.  The daemon lets a plan that leaves every tripping neighbour
+    fly while braked (``planner.daemon.Daemon._separating``).
     """
 
     def __init__(self, guard: RangeGuard, min_replan_interval_s: float = 0.5) -> None:

@@ -136,11 +136,14 @@ def leader_frame(pose_leader, pose_i) -> np.ndarray:
 
 class ScriptedRadio:
     """Publishes Range messages for every ordered pair within ``d_up_m`` at ``rate_hz``,
-    computed from the vehicles' true poses, with Gaussian noise of variance ``var_m2``."""
+    computed from the vehicles' true poses, with Gaussian noise of variance ``var_m2``;
+    ``measurers``: only pairs measured by these vehicles (a two-way ranging radio gives
+    the pair's distance to its initiator only, sim.radio_model), default all."""
 
     def __init__(self, bus: PeerBus, vehicles: dict[int, TrackingVehicle], *, rate_hz=20.0,
-                 var_m2=0.015, d_up_m=7.0, seed=0) -> None:
+                 var_m2=0.015, d_up_m=7.0, seed=0, measurers=None) -> None:
         self.bus, self.vehicles = bus, vehicles
+        self.measurers = None if measurers is None else set(measurers)
         self.period = 1.0 / rate_hz
         self.var, self.d_up = var_m2, d_up_m
         self.rng = np.random.default_rng(seed)
@@ -162,7 +165,7 @@ class ScriptedRadio:
             poses = {i: v.pose() for i, v in self.vehicles.items()}
             for i in poses:
                 for j in poses:
-                    if i == j:
+                    if i == j or (self.measurers is not None and i not in self.measurers):
                         continue
                     d = float(np.linalg.norm(poses[i][:3] - poses[j][:3]))
                     if d > self.d_up:

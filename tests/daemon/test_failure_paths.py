@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from flight import protocol
 from planner.config import parse_swarm_config
@@ -253,9 +254,10 @@ def test_a_slow_solve_plans_from_where_the_vehicle_will_be_when_its_plan_starts(
     leader frame is the world frame and the follower's estimate is dead reckoning from the
     true start: the pose handed to the planner is the truth at the plan's start up to the
     estimate's own error then (its position error, plus its yaw error turning the path
-    flown since: |e_yaw| x the distance) and one tick of motion at top speed
-    (sqrt(3) m/s x Ts: the command and telemetry timing); without the look-ahead it would
-    miss by the ~1 m the vehicle flies during the solve."""
+    flown since: |e_yaw| x the distance) and the top speed sqrt(3) m/s over one tick (the
+    command and telemetry timing) and over the EKF's lag (the estimate, a lag old, is
+    taken as the pose now); without the look-ahead it would miss by the ~1 m the vehicle
+    flies during the solve."""
     veh, leader, observer, planner, d = flying_with(rig, InjectedLatency, "latency")
     planner.daemon = d
     n0 = len(planner.calls)
@@ -263,7 +265,7 @@ def test_a_slow_solve_plans_from_where_the_vehicle_will_be_when_its_plan_starts(
                 and time.time() > planner.calls[n0 + 2][1] + 0.2, 40.0), planner.calls
     called0, t00, _, _ = planner.calls[0]
     assert abs(t00 - called0) < 0.1          # no latency measured yet: the first starts at once
-    tick = 3 ** 0.5 * d.config.estimation.ts_s
+    tick = 3 ** 0.5 * (d.config.estimation.ts_s + d.config.estimation.lag_s)
     moved = []
     for called, t0, pose0, (t_est, x_hat, _) in planner.calls[n0:n0 + 3]:
         assert t0 - called >= planner.delay_s, (t0, called)   # starts after the latency
@@ -416,17 +418,36 @@ def test_fixed_tf_stops_replanning_flies_the_final_plan_to_tf_then_brakes(rig):
 
 
 # ---------------------------------------------------------------- range guard
-def test_range_guard_brakes_while_a_measured_range_is_below_its_threshold(rig):
+class ScriptedPlans(LocalPlanner):
+    """A planner whose every solve returns a constant body velocity (``velocity``): the
+    test decides whether the plan approaches the leader or leaves it."""
+
+    velocity = np.array([-0.5, 0.0, 0.0, 0.0])
+
+    def solve(self, t0_s, horizon_s, *args, **kw):
+        ctrl = np.tile(np.asarray(self.velocity, dtype=float)[:, None], (1, self.cfg.n_ctrl))
+        self.current = InputSpline(t0_s, horizon_s, ctrl, self.cfg.degree)
+        return PlanResult(SolveStatus.OPTIMAL, self.current, 0.0, 0.0, 1, 1e-3, False,
+                          "scripted")
+
+
+@pytest.mark.parametrize("measurers", [None, (1,)], ids=["both_ends", "leader_measures"])
+def test_range_guard_brakes_while_a_measured_range_is_below_its_threshold(rig, measurers):
     """Vehicle 2 starts 1.2 m from the leader, inside yl + 3 sigma_r + L latency (1.0 +
-    0.37 + 0.87 = 2.2 m with the defaults): whatever its plan says, every setpoint is zero
-    while the radio measures that; once the leader is 4 m away the plan flies again."""
+    0.37 + 0.87 = 2.2 m with the defaults): while its plan heads for the leader every
+    setpoint is zero; a plan that leaves the leader (within 60 degrees of the line of
+    sight away) flies even below the threshold (a pair parked there stayed braked for
+    good), and the plan flies normally once the range is clear.  The same when only the
+    leader measures the pair (two-way ranging: the initiator gets the distance)."""
     veh = rig.vehicle(TrackingVehicle(2, (1.2, 0.0, 0.0, 0.0)))
     lead_veh = rig.vehicle(TrackingVehicle(1, (0.0, 0.0, 0.0, 0.0)))
     leader = FakeLeader(rig.bus("guard", 1))
     radio_bus = rig.bus("guard")
     cfg = config(vehicles={"2": {"x0": [1.2, 0.0, 0.0, 0.0]}})
-    d = rig.daemon(2, cfg, veh, "guard")
-    radio = ScriptedRadio(radio_bus, {1: lead_veh, 2: veh}).start()
+    planner = ScriptedPlans(cfg.planner.planner_config(), Role.FOLLOWER, 1,
+                            cfg.planner.objective_enum)
+    d = rig.daemon(2, cfg, veh, "guard", planner=planner)
+    radio = ScriptedRadio(radio_bus, {1: lead_veh, 2: veh}, measurers=measurers).start()
     try:
         assert wait(lambda: (leader.twist() or True) and d.plan is not None
                     and d.counters().get("guard.brake_ticks", 0) >= 20, 30.0), d.counters()
@@ -436,10 +457,16 @@ def test_range_guard_brakes_while_a_measured_range_is_below_its_threshold(rig):
         assert held and all(np.all(setpoint_frd(s) == 0) for s in held)
         assert d.counters()["guard.trips"] >= 1 and d.counters()["guard.replans"] >= 1
         assert d.mode is Mode.BRAKING
-        lead_veh._pose[0] = -4.0        # the leader is moved away (scripted truth)
-        assert wait(lambda: (leader.twist() or True) and d.mode is not Mode.BRAKING
-                    and len(veh.setpoints) > 0
-                    and np.any(setpoint_frd(veh.setpoints[-1]) != 0), 20.0), d.counters()
+        assert d.counters().get("guard.separating_ticks", 0) == 0
+        threshold = d._guard.guard.threshold_m
+        planner.velocity = np.array([0.5, 0.0, 0.0, 0.0])     # away from the leader (+x)
+        assert wait(lambda: (leader.twist() or True)
+                    and d.counters().get("guard.separating_ticks", 0) >= 5, 20.0), d.counters()
+        assert np.linalg.norm(veh.pose()[:3]) < threshold + 0.5   # it left from below
+        frd = [setpoint_frd(s) for s in veh.setpoints[n:]]
+        assert all(v[0] >= 0 and v[1] == 0 and v[2] == 0 for v in frd)   # never towards it
+        assert wait(lambda: (leader.twist() or True) and d.mode is Mode.RUNNING
+                    and np.linalg.norm(veh.pose()[:3]) > threshold, 20.0), d.counters()
     finally:
         radio.stop()
 

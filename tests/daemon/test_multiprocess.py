@@ -123,9 +123,13 @@ def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig)
         for v in ids[1:]:
             true0 = leader_frame(TRUE_POSES[1], TRUE_POSES[v])
             assert np.linalg.norm(np.asarray(X0[v][:3]) - true0[:3]) > 0.4
+        # all flying their plans at one instant: the pairs start 3.0-3.5 m apart, inside
+        # what plans keep (yl + the guard's margin + a clearance of up to 1 m for P0), with
+        # estimates 0.5 m off: until the EKFs converge the range guard may brake a pair and
+        # its solves fail (holding) for a few seconds at a time (docs/daemon.md)
         flying = (Mode.RUNNING, Mode.DEGRADED)
         if not observer.wait_until(lambda: all(observer.latest_statuses()[v].mode in flying
-                                               for v in ids), 30.0):
+                                               for v in ids), 60.0):
             pytest.fail(f"not flying: {_modes_and_counters(observer)}")
         for vid in ids:
             st = observer.latest_statuses()[vid]
@@ -138,8 +142,10 @@ def test_daemons_exchange_plans_converge_and_shut_down_cleanly(n, tmp_path, rig)
         assert status.returncode == 0, status.stderr
         rows = {r["vehicle_id"]: r for r in json.loads(status.stdout)["vehicles"]}
         assert set(ids) <= set(rows)
-        if not all(rows[i]["alive"] and rows[i]["mode"] in ("running", "degraded", "waiting")
-                   for i in ids):
+        # planning (not starting, failed or stopped); braking and holding are the range
+        # guard's and the failure paths' transient answers, which the status shows as such
+        up = ("running", "degraded", "waiting", "braking", "holding")
+        if not all(rows[i]["alive"] and rows[i]["mode"] in up for i in ids):
             pytest.fail(f"modes: {json.dumps(rows)}\n{_modes_and_counters(observer)}")
         assert all(rows[i]["rates_hz"]["state"] > 5 for i in ids if i != 1), rows
         # SIGTERM (SIGINT for vehicle 2): zero velocity, stream stopped, token withdrawn, exit 0

@@ -96,7 +96,10 @@ def test_a_backward_jump_holds_the_clock_brakes_and_never_rewinds_the_ekf(clock_
         held = (t >= BACK_AT - 1e-6) & (t < BACK_AT - BACK_BY - 1e-6)
         assert held.sum() == n_held
         assert np.all(sp[held, 1:] == 0.0)
-        assert np.any(sp[(t >= BACK_AT - 1.0) & (t < BACK_AT), 1:] != 0.0)   # it was flying
+        assert np.any(sp[(t >= BACK_AT - 1.0) & (t < BACK_AT), 1:] != 0.0), \
+            (vid, {k: v for k, v in faults["daemons"][str(vid)]["counters"].items()
+                   if k.startswith(("guard", "solve", "plan"))},
+             [e for e in faults["daemon_status"][str(vid)] if 3.5 <= e[0] <= 5.0])  # flying
     # the EKFs never went back: every follower's State times strictly increase
     st, sv = rec["state_t"], rec["state_vehicle"]
     for vid in (2, 3):
