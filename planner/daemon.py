@@ -1394,8 +1394,13 @@ class Daemon:
             older = sorted((m for m in self._nbr_plans.get(j, ())
                             if m.seq < msg.seq and m.t_start_s < msg.t_start_s),
                            key=lambda m: m.seq)
-        started = [m for m in older if m.t_start_s <= now]
-        chain = ([started[-1]] if started else []) + [m for m in older if m.t_start_s > now]
+        # in publication order, each plan supersedes the earlier ones that would start at
+        # or after it (as the publisher's own pending plans do)
+        kept: list = []
+        for m in older:
+            kept = [k for k in kept if k.t_start_s < m.t_start_s] + [m]
+        started = [m for m in kept if m.t_start_s <= now]
+        chain = ([started[-1]] if started else []) + [m for m in kept if m.t_start_s > now]
         before = []
         for m in chain:
             try:
@@ -1476,7 +1481,10 @@ class Daemon:
             self.plan = plan
             self._pending_plans = []
         else:
-            self._pending_plans.append(plan)     # flown from its start (_promote_pending)
+            # flown from its start (_promote_pending); it supersedes any pending plan that
+            # would start at or after it (the look-ahead shrinks when solves get faster)
+            self._pending_plans = [p for p in self._pending_plans
+                                   if p.t_start_s < plan.t_start_s] + [plan]
         self._plan_seq += 1
         if not braking and self.config.planner.horizon_mode == "fixed_tf" and \
                 job.horizon_s - self.config.planner.replan_period_s < self.config.planner.min_horizon_s:

@@ -280,6 +280,22 @@ def test_a_slow_solve_plans_from_where_the_vehicle_will_be_when_its_plan_starts(
     assert min(moved) > 0.5, moved
 
 
+def test_a_faster_solve_supersedes_pending_plans_that_would_start_after_it(rig):
+    """Solves slow (1 s), then fast: the look-ahead shrinks, so a new plan can start before
+    one still pending; it supersedes it (a pending list out of start order raised in
+    every tick of a loaded CI run: 23 tick errors)."""
+    veh, leader, observer, planner, d = flying_with(rig, InjectedLatency, "faster")
+    n0 = len(planner.calls)
+    assert wait(lambda: (leader.twist() or True) and len(planner.calls) >= n0 + 2, 30.0)
+    planner.delay_s = 0.0
+    n1 = len(planner.calls)
+    starts = []
+    assert wait(lambda: (leader.twist() or True, starts.append(
+        [p.t_start_s for p in d._pending_plans])) and len(planner.calls) >= n1 + 6, 30.0)
+    assert all(s == sorted(s) for s in starts)
+    assert d.counters().get("tick.errors", 0) == 0
+
+
 class InjectedBraking(LocalPlanner):
     """The real planner, with a switch that makes every later solve come back the way
     LocalPlanner.solve reports a failed solve whose plan in force was unsafe (a collision or
