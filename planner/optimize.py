@@ -169,7 +169,8 @@ class PlannerConfig:
     # how a robot keeps yl from a neighbour's predicted samples (docs/math.md):
     # "halfspace": on its own side of the plane between its own plan in force and the
     # neighbour's, at every sample, with half the requirement (consistent when both ends
-    # replan at once: the daemon); "distance": the distance itself (exact when the
+    # replan at once, as daemons do; optional, docs/daemon.md); "distance": the distance
+    # itself (the default; exact when the
     # neighbour's plan is the one it will fly: a sequential, Gauss-Seidel round)
     collision_rule: str = "distance"
     # "halfspace": the samples within this time of the planning instant use the half-space
