@@ -114,8 +114,8 @@ class SolveJob:
     x_hat: np.ndarray
     P: np.ndarray
     initial: InputSpline | None = None
-    #: the plan in force as the neighbours know it (the last published one, None once it
-    #: expired: the vehicle hovers); the half-space collision rows are built from it
+    #: the vehicle's own motion as the neighbours know it (the plan in force, then any
+    #: pending ones; None: hovering), from which the half-space collision rows are built
     own_plan: InputSpline | PlanSequence | None = None
     #: when the job was handed over (``t0_s`` is later by the commit time, see
     #: :meth:`Daemon._submit_solve`); a result later than this plus the deadline is late
@@ -294,7 +294,7 @@ class Daemon:
         guard = RangeGuard(pcfg.collision_m, math.sqrt(config.estimation.r_m2),
                            pcfg.max_closing_speed_m_s, sf.guard_latency_s)
         self._guard = RangeGuardMonitor(guard) if sf.range_guard else None
-        self._guard_band_m = guard.plan_margin_m if sf.range_guard else 0.0
+        self._guard_margin_m = guard.plan_margin_m if sf.range_guard else 0.0
         self._guard_brake = False
         # the guard's separating release (_separating): who tripped it, their estimated
         # positions, and the ranges when the release began
@@ -311,8 +311,9 @@ class Daemon:
         self._range_buf: list = []
         self._last_range_ok_s = -math.inf
         self.plan: InputSpline | None = None
-        # accepted plans that start later (at their solve's deadline, _submit_solve), by
-        # start time: each takes over from self.plan at its start (_promote_pending)
+        # accepted plans that start later (when their solve was expected back,
+        # _commit_s), by start time: each takes over from self.plan at its start
+        # (_promote_pending)
         self._pending_plans: list[InputSpline] = []
         self._solve_latencies_s: collections.deque = collections.deque(maxlen=5)
         # neighbours' recent plans (a plan published before it starts needs the one it
@@ -1325,7 +1326,7 @@ class Daemon:
             infos.append(NeighbourInfo(self.config.swarm.index_of(j),
                                        advance_pose(pose0, spline, t_pose, t_plan), spline,
                                        self._inv_noise, bool(tree), prior,
-                                       self._guard_band_m + clearance_m(
+                                       self._guard_margin_m + clearance_m(
                                            own_sigma, position_sigma_m(prior))))
         if self.is_leader:
             pose0, own_prior, x_hat, P = np.zeros(4), None, np.zeros(4), np.zeros((4, 4))
@@ -1338,7 +1339,7 @@ class Daemon:
             t_pose = min(float(t_pose), now)
             pose0, own_prior = x_hat, prior_info_z(P, float(x_hat[3]))
         # from the estimate's own time (the EKF runs a lag behind) to the plan's start
-        in_force = self._own_plans(t_pose, t_plan)
+        in_force = self._own_plans(t_pose)
         pose0 = advance_pose(pose0, in_force, t_pose, t_plan)
         initial = None
         if self.planner.current is None and pc.initial_guess == "random":
@@ -1402,27 +1403,24 @@ class Daemon:
         started = [m for m in kept if m.t_start_s <= now]
         chain = ([started[-1]] if started else []) + [m for m in kept if m.t_start_s > now]
         before = []
-        for m in chain:
+        for m in chain:              # in start order (each kept one starts after the rest)
             try:
                 before.append(InputSpline(m.t_start_s, m.duration_s,
                                           np.asarray(m.control_points), m.degree))
             except ValueError:
                 return spline
-        starts = [b.t_start_s for b in before]
-        if not before or starts != sorted(starts):
-            return spline
-        return PlanSequence((*before, spline))
+        return PlanSequence((*before, spline)) if before else spline
 
-    def _own_plans(self, now: float, t_plan: float):
-        """The vehicle's own motion from ``now`` to past ``t_plan`` as the neighbours know
-        it: the plan in force (hovering if none is), then a pending one from its start."""
-        in_force = self.plan if self.plan is not None and self.plan_valid(now) else None
+    def _own_plans(self, t_from_s: float):
+        """The vehicle's own motion from ``t_from_s`` on as the neighbours know it: the plan
+        in force (hovering if none is), then the pending ones from their starts."""
+        in_force = self.plan if self.plan is not None and self.plan_valid(t_from_s) else None
         pending = self._pending_plans
         if not pending:
             return in_force
         if in_force is None:
-            span = max(pending[0].t_start_s - now, 1e-3)
-            in_force = InputSpline(now, span, np.zeros_like(pending[0].control_points),
+            span = max(pending[0].t_start_s - t_from_s, 1e-3)
+            in_force = InputSpline(t_from_s, span, np.zeros_like(pending[0].control_points),
                                    pending[0].degree)
         return PlanSequence((in_force, *pending))
 

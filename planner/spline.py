@@ -181,7 +181,7 @@ class PlanSequence:
     """Plans that take over from one another: each is in force from its own start until the
     next one's (before the first, the first clamped; after the last's end, its last value).
 
-    A daemon publishes a plan before it starts (it starts when the solve's deadline is up,
+    A daemon publishes a plan before it starts (it starts when its solve is expected back,
     so that the plan was made from where the vehicle will be then), so a neighbour's motion
     up to that start is its previous plan's: predictions over such a span use both.
     ``plans``: ordered by start time, at least one.

@@ -255,9 +255,10 @@ def test_a_slow_solve_plans_from_where_the_vehicle_will_be_when_its_plan_starts(
     true start: the pose handed to the planner is the truth at the plan's start up to the
     estimate's own error then (its position error, plus its yaw error turning the path
     flown since: |e_yaw| x the distance) and the top speed sqrt(3) m/s over one tick (the
-    command and telemetry timing) and over the EKF's lag (the estimate, a lag old, is
-    taken as the pose now); without the look-ahead it would miss by the ~1 m the vehicle
-    flies during the solve."""
+    command and telemetry timing) and over the EKF's lag (the look-ahead flies the plan
+    in force from the estimate's time, a lag back, and that plan may have taken over
+    within the lag); without the look-ahead it would miss by the ~1 m the vehicle flies
+    during the solve."""
     veh, leader, observer, planner, d = flying_with(rig, InjectedLatency, "latency")
     planner.daemon = d
     n0 = len(planner.calls)
