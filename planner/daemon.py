@@ -58,6 +58,9 @@ _MAX_CATCHUP_STEPS = 20
 LOCKSTEP_PEER_TIMEOUT_S = 30.0
 #: ranges kept for the EKF ahead of its time (the newest; more are counted as dropped)
 RANGE_BUFFER_MAX = 1000
+#: lockstep: wall time the first tick, at step 0, waits for every configured peer's
+#: liveliness token (the swarm's start; docs/sitl.md)
+LOCKSTEP_START_WAIT_S = 10.0
 #: range guard: while it brakes, a plan whose velocity is within this angle of the line of
 #: sight away from every neighbour that tripped it flies (Daemon._separating)
 SEPARATING_CONE_DEG = 60.0
@@ -600,6 +603,21 @@ class Daemon:
             return frozenset(self.bus.alive()) if has_alive else frozenset(peers)
         with self._peer_cond:
             if self._present_at_start is None:
+                if step == 0:
+                    # the swarm's start: the simulator hands over once every daemon's token
+                    # is up on its own session, but this session may not have seen them all
+                    # yet (a loaded machine); a peer missing here would not be waited for
+                    # at step 1, and its step-0 messages would be used or not by chance
+                    deadline = time.monotonic() + LOCKSTEP_START_WAIT_S
+                    while not stop.is_set() and not set(peers) <= alive_now():
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            self._counters["lockstep.start_peers_missing"] += 1
+                            log.warning("lockstep: at step 0, peers %s not seen after %.0f s; "
+                                        "going on without waiting for them",
+                                        sorted(set(peers) - alive_now()), LOCKSTEP_START_WAIT_S)
+                            break
+                        self._peer_cond.wait(min(left, 0.02))
                 self._present_at_start = alive_now()
                 self._first_step = step
             if step == 0:
@@ -1689,11 +1707,14 @@ class Daemon:
     def _slewed(self, u: np.ndarray, now: float, release: bool) -> np.ndarray:
         """Rate-limit the command (after a join or a re-engagement): at most
         SLEW_ACCEL_M_S2 (linear, as a vector) and SLEW_YAW_ACCEL_RAD_S2 (yaw rate) of change
-        per second of the daemon's clock (ticks that catch up after a stall change nothing
-        more); off again once it has caught up with a plan's command
-        (``release``; not while joining or hovering before the first plan)."""
-        ts = max(0.0, now - self._slew_t) if self._slew_t is not None else \
-            self.config.estimation.ts_s
+        per second of the daemon's clock, and never more than one tick period's worth in
+        one tick: after a stalled tick (a loaded machine) the command moves one tick's step,
+        not the stall's (a 175 ms stall had put a 0.175 m/s step on the wire between two
+        50 ms stream periods); ticks that catch up after a stall change nothing more.  Off
+        again once it has caught up with a plan's command (``release``; not while joining
+        or hovering before the first plan)."""
+        ts_max = self.config.estimation.ts_s
+        ts = min(max(0.0, now - self._slew_t), ts_max) if self._slew_t is not None else ts_max
         self._slew_t = now
         d = u - self._slew_u
         lim = SLEW_ACCEL_M_S2 * ts

@@ -9,9 +9,11 @@ twist over the window (eq. 2 of the paper, exact ZOH steps), as a weighted nonli
 squares problem in the state at the window's start:
 
 * unknowns: ``x_i(t_0)`` (4) and, for each follower anchor ``j``, the error ``b_j`` of its
-  broadcast position, taken constant over the window (a converged EKF's error moves slowly)
-  with the prior ``N(0, P_j)``: the neighbours' uncertainty is *considered* with its full
-  correlation over the window (Schmidt), not treated as independent noise per range;
+  broadcast position, taken constant over each ``ANCHOR_SEGMENT_S`` (1 s) of the window and
+  independent between such pieces, with the prior ``N(0, P_j)``: the neighbours'
+  uncertainty is *considered* with its correlation over a piece (Schmidt), not treated as
+  independent noise per range; one constant error over the whole window was wrong (a SITL
+  neighbour's error moved 0.35 m in 5.5 s) and put the yaw 4-6 sigma off;
 * priors: yaw ``N(yaw_guess, pi^2 / 3)`` (the variance of a uniform angle: "unknown"), the
   position ``N(0, pos_prior_sigma_m^2 I)`` (weak: it only regularises a direction the
   geometry leaves free);
@@ -43,7 +45,7 @@ numpy and scipy only (no I/O): the daemon (``planner.daemon``) collects the wind
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -216,6 +218,9 @@ __all__ = ["YAW_UNINFORMED_VAR", "WindowRange", "RangeFix", "WindowModel", "fix_
 
 #: variance of an angle uniform on the circle, rad^2: what "yaw unknown" means here
 YAW_UNINFORMED_VAR = math.pi ** 2 / 3.0
+#: a follower anchor's broadcast error is taken as constant over this much of a window, and
+#: independent between such pieces (:func:`_segmented`)
+ANCHOR_SEGMENT_S = 1.0
 
 _SPHERE = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1],
                     [1, 1, 1], [1, 1, -1], [1, -1, 1], [1, -1, -1], [-1, 1, 1], [-1, 1, -1],
@@ -339,6 +344,18 @@ def _usable_ranges(ranges, n_steps: int) -> list:
                                    and np.all(np.isfinite(r.anchor_pos))))]
 
 
+def _segmented(rs, dt_s: float, segment_s: float | None) -> list:
+    """The ranges with each follower anchor's error split into independent pieces of
+    ``segment_s`` of the window (key ``(anchor, piece)``): a neighbour's EKF error is not
+    constant over a window of seconds (it moved 0.35 m over a 5.5 s SITL window, against a
+    sigma of 0.17 m per axis), and a single constant error made the fix over-confident in
+    its yaw (6 sigma, docs/daemon.md).  None: one error per anchor over the whole window."""
+    if segment_s is None:
+        return list(rs)
+    steps = max(1, int(round(segment_s / dt_s)))
+    return [r if r.anchor == 0 else replace(r, anchor=(r.anchor, r.k // steps)) for r in rs]
+
+
 def _range_rows(rs, n_state: int):
     """Arrays of the ranges ``rs`` for the least squares, the anchors' error parameters after
     ``n_state`` state parameters: (anchors, their columns, parameter count, grid indices,
@@ -371,15 +388,17 @@ def _anchor_chol(rs, anchor: int) -> np.ndarray:
 def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: float = 0.0,
                     pos_prior_sigma_m: float = 14.0, max_nfev: int = 60,
                     n_samples: int = 3000, n_kernels: int = 100,
-                    seed: int = 0) -> RangeFix | None:
+                    seed: int = 0,
+                    anchor_segment_s: float | None = ANCHOR_SEGMENT_S) -> RangeFix | None:
     """The leader-frame state at the end of the window from its ranges (module docstring).
 
     ``inputs`` (K, 2, 4): leader and own body twists per step; ``ranges``: a sequence of
     :class:`WindowRange` (grid index 0..K).  ``Q_step`` (4, 4): process noise of one step
-    (default none).  Returns None if there is no usable range.
+    (default none).  A follower anchor's error is one unknown per ``anchor_segment_s`` of
+    the window (:func:`_segmented`).  Returns None if there is no usable range.
     """
     model = WindowModel(inputs, dt_s)
-    rs = _usable_ranges(ranges, model.K)
+    rs = _segmented(_usable_ranges(ranges, model.K), dt_s, anchor_segment_s)
     if not rs:
         return None
     anchors, col, n_par, k_idx, z, w, a_pos, a_col = _range_rows(rs, 4)
@@ -646,7 +665,8 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
 
 
 def fix_yaw_from_probe(inputs, dt_s: float, ranges, p_prior, P_prior, *, Q_step=None,
-                       n_yaw: int = 72, max_nfev: int = 40) -> RangeFix | None:
+                       n_yaw: int = 72, max_nfev: int = 40,
+                       anchor_segment_s: float | None = ANCHOR_SEGMENT_S) -> RangeFix | None:
     """Position and yaw from a window in which the vehicle moved (a probe), given a prior on
     its position at the window's start (``p_prior`` (3,), ``P_prior`` (3, 3): a hover fix of
     :func:`fix_from_ranges`).
@@ -662,7 +682,7 @@ def fix_yaw_from_probe(inputs, dt_s: float, ranges, p_prior, P_prior, *, Q_step=
     :func:`fix_from_ranges` instead.)
     """
     model = WindowModel(inputs, dt_s)
-    rs = _usable_ranges(ranges, model.K)
+    rs = _segmented(_usable_ranges(ranges, model.K), dt_s, anchor_segment_s)
     p_prior = np.asarray(p_prior, float)
     P_prior = 0.5 * (np.asarray(P_prior, float) + np.asarray(P_prior, float).T)
     if not rs or not np.all(np.isfinite(p_prior)) or not is_spd_3(P_prior):

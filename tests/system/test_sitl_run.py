@@ -188,6 +188,20 @@ def _daemon_differences(out_a, out_b) -> dict:
     return diff
 
 
+def _first_state_difference(a, b) -> dict | None:
+    """The first State (in recording order) that differs between two recordings: when and
+    in which vehicle a divergence started (the start-up, or a tick in the mission)."""
+    n = min(len(a["state_t"]), len(b["state_t"]))
+    for k in range(n):
+        if not (a["state_t"][k] == b["state_t"][k] and a["state_vehicle"][k] == b["state_vehicle"][k]
+                and np.array_equal(a["state_x_hat"][k], b["state_x_hat"][k])):
+            th = float(a["t_handover"])
+            return {"index": k, "t_mission_s": [float(a["state_t"][k]) - th,
+                                                float(b["state_t"][k]) - th],
+                    "vehicle": [int(a["state_vehicle"][k]), int(b["state_vehicle"][k])]}
+    return None if len(a["state_t"]) == len(b["state_t"]) else {"index": n, "lengths_differ": True}
+
+
 @pytest.mark.slow
 def test_a_seeded_lockstep_run_is_reproducible(seeded_run):
     _, first, out_a, (rc, err, out_b) = seeded_run
@@ -196,7 +210,9 @@ def test_a_seeded_lockstep_run_is_reproducible(seeded_run):
     assert sorted(a.files) == sorted(b.files)
     for key in a.files:     # truth every 10 ms, every State, every setpoint: bit for bit
         assert a[key].shape == b[key].shape and np.array_equal(a[key], b[key]), \
-            (key, a[key].shape, b[key].shape, _daemon_differences(out_a, out_b))
+            json.dumps({"key": key, "shapes": [a[key].shape, b[key].shape],
+                        "first_state_difference": _first_state_difference(a, b),
+                        "counters": _daemon_differences(out_a, out_b)}, default=str)
     assert (out_a / "plans.json").read_text() == (out_b / "plans.json").read_text()
     twin = json.loads((out_b / "run.json").read_text())["record"]
     mine = json.loads(json.dumps(_jsonable(first.record)))

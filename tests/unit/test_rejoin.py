@@ -10,6 +10,7 @@ position carries an error drawn from its covariance and constant over the window
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -304,3 +305,103 @@ def test_weak_geometries_the_fix_covariance_holds_its_error_nees_coverage():
     above = int(np.sum(vals > chi2.ppf(0.99, d)))
     assert above <= 2, (above, np.round(vals, 1))
     assert np.mean(vals) >= chi2.ppf(0.005, n * d) / n, (np.mean(vals), np.round(vals, 1))
+
+
+def _drifting_window(rng, poses, tw, k_steps, tau_s):
+    """The daemon's window: leader ranges at even steps, i-j at odd ones (10 Hz each), j's
+    broadcast error a Gauss-Markov process with j's covariance P_J as its stationary one
+    and correlation time ``tau_s`` (an EKF's error: correlated, but not constant, over a
+    window of seconds)."""
+    rho = math.exp(-DT / tau_s)
+    L = np.linalg.cholesky(P_J)
+    b = L @ rng.normal(size=3)
+    out = []
+    for k in range(k_steps + 1):
+        d0 = float(np.linalg.norm(poses[k, 1, :3] - poses[k, 0, :3]))
+        d2 = float(np.linalg.norm(poses[k, 1, :3] - poses[k, 2, :3]))
+        if k % 2 == 0:
+            out.append(WindowRange(k, d0 + rng.normal(0.0, math.sqrt(R_VAR)), R_VAR, 0))
+        else:
+            pos = leader_frame(poses[k, 0], poses[k, 2])[:3] + b
+            out.append(WindowRange(k, d2 + rng.normal(0.0, math.sqrt(R_VAR)), R_VAR, 2, pos, P_J))
+        b = rho * b + math.sqrt(1.0 - rho ** 2) * (L @ rng.normal(size=3))
+    return np.stack([tw[:, 0], tw[:, 1]], axis=1), out
+
+
+def test_a_neighbours_drifting_error_keeps_the_yaw_honest_monte_carlo():
+    """A daemon-like join window (5.5 s, the last 3 s the daemon's probe: 0.5 m/s forward
+    and 0.3 m/s up, then back) with two anchors, the follower's broadcast error drifting
+    with a 1.5 s correlation time (as the SITL neighbour's did: 0.35 m over the window with
+    sigma ~0.17 m per axis), the leader turning: over 20 windows every yaw error is inside
+    3.5 sigma (Gaussian: P(|z| > 3.5) = 5e-4 per window) and the mean squared yaw z is below
+    the 99.5 % point of chi2(20) / 20 (2.0)."""
+    rng = np.random.default_rng(21)
+    k_steps, hover = 110, 50
+    poses, tw = simulate(rng, own_moves=False, z_spread=True, K=k_steps)
+    tw[:, 1] = 0.0
+    probe = np.arange(k_steps) >= hover
+    first = np.arange(k_steps) < hover + (k_steps - hover) // 2
+    tw[:, 1, 0] = np.where(probe, np.where(first, 0.5, -0.5), 0.0)
+    tw[:, 1, 2] = np.where(probe, np.where(first, 0.3, -0.3), 0.0)
+    tw[:, 0, 3] = 0.8 * np.sin(0.9 * np.arange(k_steps) * DT)      # the leader turns
+    poses, tw = _resimulate(poses[0], tw)
+    true = leader_frame(poses[k_steps, 0], poses[k_steps, 1])
+    z = []
+    for _ in range(20):
+        inputs, rs = _drifting_window(rng, poses, tw, k_steps, tau_s=1.5)
+        fix = fix_from_ranges(inputs, DT, rs)
+        z.append(float(wrap_angle(fix.x[3] - true[3])) / math.sqrt(fix.P[3, 3]))
+    assert np.all(np.abs(z) < 3.5), np.round(z, 2)
+    assert np.mean(np.square(z)) < chi2.ppf(0.995, 20) / 20, np.round(z, 2)
+
+
+SITL_WINDOWS = Path(__file__).parent / "data" / "sitl_join_windows.npz"
+
+
+def _sitl_window(data, tag):
+    rs = []
+    for k, r, v, a, pos, cov in zip(data[f"{tag}_k"], data[f"{tag}_range_m"], data[f"{tag}_var_m2"],
+                                    data[f"{tag}_anchor"], data[f"{tag}_anchor_pos"],
+                                    data[f"{tag}_anchor_cov"]):
+        rs.append(WindowRange(int(k), float(r), float(v), 0) if a == 0 else
+                  WindowRange(int(k), float(r), float(v), int(a), pos, cov))
+    return data[f"{tag}_inputs"], rs, data[f"{tag}_truth_end"]
+
+
+@pytest.mark.parametrize("tag", ["a", "b"])
+def test_the_recorded_sitl_join_windows_give_an_honest_yaw(tag):
+    """Two join windows recorded by the restarted daemon 3 of `cg-sim run --fault
+    restart:vehicle=3,at=2,after=0.5` (tests/system/test_restart.py; the inputs and ranges
+    the daemon collected, its neighbour's broadcast estimates, and the truth from the run's
+    recording at the window's end).  With one constant error per anchor over the window the
+    fix put the yaw 6.3 and 4.4 sigma off (the neighbour's error moved 0.35 m meanwhile; the
+    system test failed in 5 of 7 runs): asserted, so that the data still shows the failure.
+    With one error per ANCHOR_SEGMENT_S: inside 3.5 sigma, and the position inside its
+    covariance (99.9 % of chi2(3))."""
+    data = np.load(SITL_WINDOWS)
+    inputs, rs, true = _sitl_window(data, tag)
+    const = fix_from_ranges(inputs, DT, rs, seed=3, anchor_segment_s=None)
+    assert abs(wrap_angle(const.x[3] - true[3])) > 3.5 * math.sqrt(const.P[3, 3])
+    fix = fix_from_ranges(inputs, DT, rs, seed=3)
+    e = fix.x - true
+    e[3] = wrap_angle(e[3])
+    assert abs(e[3]) < 3.5 * math.sqrt(fix.P[3, 3]), (e, fix.P[3, 3])
+    assert e[:3] @ np.linalg.solve(fix.P[:3, :3], e[:3]) < chi2.ppf(0.999, 3), (e, fix.P)
+
+
+def _resimulate(pose0, tw):
+    """World poses from ``pose0`` (n, 4) and the twists (K, n, 4), 200 Euler substeps."""
+    K_, n = tw.shape[0], tw.shape[1]
+    poses = np.zeros((K_ + 1, n, 4))
+    poses[0] = pose0
+    h = DT / 200
+    for k in range(K_):
+        p = poses[k].copy()
+        for _ in range(200):
+            c, s = np.cos(p[:, 3]), np.sin(p[:, 3])
+            p[:, 0] += h * (c * tw[k, :, 0] - s * tw[k, :, 1])
+            p[:, 1] += h * (s * tw[k, :, 0] + c * tw[k, :, 1])
+            p[:, 2] += h * tw[k, :, 2]
+            p[:, 3] += h * tw[k, :, 3]
+        poses[k + 1] = p
+    return poses, tw
