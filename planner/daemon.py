@@ -390,6 +390,9 @@ class Daemon:
         self._join_win: dict | None = None
         self._join_probe_t0: float | None = None          # daemon time the probe started
         self.join_fix = None                              # the accepted planner.rejoin.RangeFix
+        # what it was computed from, kept for a post-mortem: (t0_s, t_s, inputs (K, 2, 4),
+        # the WindowRanges)
+        self.join_window: tuple | None = None
         self._slew_u: np.ndarray | None = None            # rate-limited command (active if set)
         self._slew_t: float | None = None
         self._slew_until_joined = False
@@ -1157,6 +1160,7 @@ class Daemon:
         if fix.pos_sigma_max_m > JOIN_MAX_SIGMA_M and not longest:
             return
         self.join_fix = fix
+        self.join_window = (w["t0"], w["t"], np.asarray(w["inputs"]), list(w["ranges"]))
         self.ekf = DecentralizedEKF(self.index, fix.x, fix.P, self._est_cfg, t0_s=w["t"])
         x_hat, P = self.ekf.x_hat_i, _sym(self.ekf.P_i)
         self._est = (w["t"], x_hat, P)

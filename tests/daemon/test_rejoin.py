@@ -11,6 +11,7 @@ its twist published at 20 Hz) and follower 2 (hovering, its converged State publ
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -72,6 +73,37 @@ class ScriptedNeighbours:
             self._stop.wait(0.05)
 
 
+def _window_diagnosis(d, vehicles) -> dict:
+    """What the daemon's accepted join window held against the truth (a failure's message):
+    the largest difference of its inputs from the true twists (leader, own), and the range
+    residuals at the true positions per anchor (mean, sd: the radio's sd is sqrt(r_var))
+    for the window's grid times shifted by -0.1 .. 0.1 s (a timing error shows as a shift
+    with a smaller residual)."""
+    t0, t1, inputs, ranges = d.join_window
+    ts = (t1 - t0) / len(inputs)
+
+    def twist(v, t):
+        a, b = vehicles[v].pose_at(t), vehicles[v].pose_at(t + ts)
+        c, s_ = math.cos(a[3]), math.sin(a[3])
+        dv = (np.asarray(b[:3]) - np.asarray(a[:3])) / ts
+        return np.array([c * dv[0] + s_ * dv[1], -s_ * dv[0] + c * dv[1], dv[2],
+                         ((b[3] - a[3] + math.pi) % (2 * math.pi) - math.pi) / ts])
+    true_in = np.array([[twist(1, t0 + k * ts), twist(3, t0 + k * ts)] for k in range(len(inputs))])
+    out = {"input_err_max": np.abs(inputs - true_in).max(axis=(0, 2)).round(3).tolist()}
+    for shift in (-0.1, 0.0, 0.1):
+        res = {}
+        for r in ranges:
+            t = t0 + r.k * ts + shift
+            p3 = np.asarray(leader_frame(vehicles[1].pose_at(t), vehicles[3].pose_at(t))[:3])
+            a = np.zeros(3) if r.anchor == 0 else \
+                np.asarray(leader_frame(vehicles[1].pose_at(t), vehicles[2].pose_at(t))[:3])
+            res.setdefault(r.anchor, []).append(r.range_m - float(np.linalg.norm(p3 - a)))
+        out[f"residuals_shift_{shift:+.1f}"] = {a: (round(float(np.mean(v)), 3),
+                                                    round(float(np.std(v)), 3), len(v))
+                                                for a, v in res.items()}
+    return out
+
+
 def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_smoothly(rig):
     cfg = config(swarm={"vehicle_ids": [1, 2, 3]},
                  vehicles={"2": {"x0": [-2.5, 3.5, 0.5, 0.5]},
@@ -114,7 +146,8 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     # probe in this weak geometry having said little)
     assert d.counters().get("join.probes", 0) == 1, d.counters()
     e_yaw = (fix.x[3] - true[3] + np.pi) % (2 * np.pi) - np.pi
-    assert abs(e_yaw) < 3.5 * np.sqrt(fix.P[3, 3]), (e_yaw, fix.P[3, 3])
+    assert abs(e_yaw) < 3.5 * np.sqrt(fix.P[3, 3]), (e_yaw, fix.P[3, 3],
+                                                     _window_diagnosis(d, vehicles))
     # nothing was published from the take-off prior: every State of vehicle 3 is from or
     # after the fix, and the first one is the fix
     assert wait(lambda: len(observer.latest_states()) >= 2)

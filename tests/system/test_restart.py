@@ -17,7 +17,8 @@ barrier and the planning.  The bounds:
   0.05 m/s: the telemetry is one 20 Hz sample old, the HOLD loop decelerates at
   <= 1.4 m/s^2 from the <= 0.2 m/s seen in HOLD); from then on consecutive setpoints (one per
   50 ms of simulation time) differ by at most SLEW_ACCEL x 50 ms = 0.05 m/s until the
-  limiter has caught up with the plan (it is off after that, as before the kill);
+  limiter has caught up with the plan (it is off after that, as before the kill), brakes
+  (a step to zero) excepted;
 * no pair of vehicles closer than yl (1 m).
 """
 
@@ -124,8 +125,12 @@ def test_a_restarted_daemon_rejoins_with_an_honest_estimate_and_no_command_jump(
                        v_world[2]])
     assert np.linalg.norm(first - v_body) < 0.05, (first, v_body)
     du = np.linalg.norm(np.diff(sp[k:, 1:4], axis=0), axis=1)
-    stop = int(np.argmax(du > SLEW_ACCEL_M_S2 * TS + 1e-6)) if np.any(
-        du > SLEW_ACCEL_M_S2 * TS + 1e-6) else len(du)
+    # a step to zero is a brake (the range guard's, a plan's expiry): never delayed, by
+    # design, and the limiter goes on from it; so it is not counted (in one CI run the
+    # guard tripped on a pair 13.6 s in, before the limiter had caught up)
+    brake = np.all(sp[k + 1:, 1:5] == 0, axis=1)
+    jump = (du > SLEW_ACCEL_M_S2 * TS + 1e-6) & ~brake
+    stop = int(np.argmax(jump)) if np.any(jump) else len(du)
     # the limiter was active until at least the vehicle flew its plan (caught up)
     assert stats.get("slew.caught_up", 0) >= 1 or stop == len(du), stats
     n_limited = stats.get("slew.limited_ticks", 0)
