@@ -52,6 +52,10 @@ __all__ = ["Daemon", "DaemonSnapshot", "SolveJob", "SolverWorker", "select_paren
 log = logging.getLogger(__name__)
 
 _MAX_STATUS_COUNTERS = 48
+#: EKF steps a follower catches up one by one after a stall when the leader's twists of the
+#: gap are not in its history (a clock jump: no time passed for the leader); more is one
+#: long prediction (``ekf.catchup_jumps``).  With them (a frozen process, a long fix) it
+#: steps through up to the history's length (``_INPUT_HIST_LEN``)
 _MAX_CATCHUP_STEPS = 20
 #: lockstep: wall time a tick waits for a neighbour's acknowledgement of the previous step
 #: (and the messages it names) before it goes on without them (counted)
@@ -95,6 +99,9 @@ JOIN_PROBE_SPEED_M_S = 0.5
 #: its height): with everyone near one height the ranges cannot tell z from -z (the mirror
 #: image about the neighbours' plane), and the own height change can
 JOIN_PROBE_CLIMB_M_S = 0.3
+#: EKF steps without a measured own twist: the unknown input's sigma floor per component
+#: (m/s, rad/s), beside half the last measured twist (Daemon._blind_q)
+BLIND_SIGMA_FLOOR = 0.1
 #: samples of the own and leader twists kept (at the loop's 20 Hz: 10 s)
 _INPUT_HIST_LEN = 200
 #: commands after a (re)join or a re-engagement change by at most this per second
@@ -350,6 +357,10 @@ class Daemon:
         # join window to catch up after the EKF thread was busy with a fix for seconds
         self._own_hist: collections.deque = collections.deque(maxlen=_INPUT_HIST_LEN)
         self._twist_hist: collections.deque = collections.deque(maxlen=_INPUT_HIST_LEN)
+        self._twist_inbox: collections.deque = collections.deque(maxlen=_INPUT_HIST_LEN)
+        self._twist_lock = threading.Lock()
+        self._own_blind_s = 0.0          # EKF time since the last step with a measured own twist
+        self._own_ref: np.ndarray | None = None   # the last measured own twist before it
         self._last_twist_t = -math.inf
         self._state_hist: dict[int, collections.deque] = {}
         self._rng = np.random.default_rng(config.planner.seed + vehicle_id)
@@ -402,6 +413,8 @@ class Daemon:
         on_message = getattr(bus, "on_message", None)
         if callable(on_message):
             on_message(self._on_plan_received, kinds=[Kind.PLAN])
+            if not self.lockstep:
+                on_message(self._on_twist, kinds=[Kind.TWIST])
             if self.lockstep:
                 on_message(self._on_peer_message,
                            kinds=[Kind.STATE, Kind.PLAN, Kind.TWIST, Kind.TICK])
@@ -879,10 +892,54 @@ class Daemon:
         return self._last_cmd.copy()   # best knowledge: what we command
 
     def _record_twist(self) -> None:
-        tw = self._latest_twist()
-        if tw is not None and (not self._twist_hist or tw.t_s > self._twist_hist[-1][0]):
-            self._twist_hist.append((tw.t_s, np.array([*tw.v_body_flu_m_s, tw.yaw_rate_rad_s],
-                                                      dtype=float)))
+        """Add the leader's twists received since the last call to the history, in time
+        order: every one, not just the newest, so that a stalled loop or EKF thread (a
+        frozen process, a long fix) still integrates what the leader did meanwhile (one
+        held twist over a 3 s freeze put an 8-vehicle soak's vehicle 3 89 degrees off).
+        In lockstep: those its fence admits; on the wall clock: those the bus delivered
+        (``_on_twist``), or the bus's newest if it has no callbacks."""
+        if self.lockstep:
+            leader = self.config.swarm.leader_id
+            with self._peer_lock:
+                newest = self._fenced_latest(Kind.TWIST, leader)
+                new = [] if newest is None else \
+                    [m for m in self._peer_hist[Kind.TWIST].get(leader, ()) if m.t_s <= newest.t_s]
+        else:
+            new = []
+            while self._twist_inbox:
+                new.append(self._twist_inbox.popleft())
+            tw = self.bus.latest_twist()
+            if tw is not None:
+                new.append(tw)
+        with self._twist_lock:          # the loop and the EKF thread both record
+            for tw in sorted(new, key=lambda m: m.t_s):
+                if not self._twist_hist or tw.t_s > self._twist_hist[-1][0]:
+                    self._twist_hist.append((tw.t_s, np.array(
+                        [*tw.v_body_flu_m_s, tw.yaw_rate_rad_s], dtype=float)))
+
+    def _blind_q(self, blind_s: float, ts: float, ref: np.ndarray) -> np.ndarray:
+        """Extra process noise of one step ``blind_s`` into a stretch without own velocity
+        measurements.  The vehicle flew on at its last measured twist ``ref`` and then its
+        failsafe braked it to zero: the step's input is taken as ``ref / 2``, an unknown
+        constant with one sigma ``|ref| / 2 + BLIND_SIGMA_FLOOR`` per component over the
+        stretch, so the variance grows as (sigma t)^2."""
+        sigma = 0.5 * np.abs(np.asarray(ref, dtype=float)) + BLIND_SIGMA_FLOOR
+        inc = blind_s ** 2 - max(blind_s - ts, 0.0) ** 2
+        return np.diag(sigma ** 2 * inc)
+
+    def _twists_cover(self, t_from: float, t_to: float, max_gap_s: float) -> bool:
+        """The leader's twist history has samples over [t_from, t_to], none more than
+        ``max_gap_s`` apart (nor from either end)."""
+        with self._twist_lock:
+            ts = [t for t, _ in self._twist_hist if t_from - max_gap_s <= t <= t_to]
+        if not ts or ts[0] > t_from + max_gap_s or ts[-1] < t_to - max_gap_s:
+            return False
+        return all(b - a <= max_gap_s for a, b in zip(ts, ts[1:]))
+
+    def _on_twist(self, msg) -> None:
+        """Wall clock: keep every leader twist the bus accepts (Zenoh thread)."""
+        if isinstance(msg, LeaderTwist) and msg.vehicle_id == self.config.swarm.leader_id:
+            self._twist_inbox.append(msg)
 
     @staticmethod
     def _input_at(hist, t_s: float, max_age_s: float) -> np.ndarray | None:
@@ -972,16 +1029,34 @@ class Daemon:
             return
         self._record_twist()
         est = self.config.estimation
-        if steps > _MAX_CATCHUP_STEPS:   # the loop was stalled: one long prediction
+        if steps > _MAX_CATCHUP_STEPS and (steps > _INPUT_HIST_LEN or not self._twists_cover(
+                ekf.t_s, ekf.t_s + steps * ts, est.twist_max_age_s)):
+            # stalled, and what the leader did meanwhile is not known: one long prediction
             self._counters["ekf.catchup_jumps"] += 1
             ekf.predict(u_own, self._twist_for(ekf.t_s, est), dt_s=(steps - 1) * ts)
             steps = 1
+        elif steps > 2:                  # behind by more than a tick's jitter
+            self._counters["ekf.catchup_steps"] += steps - 1
         for _ in range(steps):
             mid = ekf.t_s + 0.5 * ts     # ZOH over the step: the inputs in force at its middle
             u_i = self._input_at(self._own_hist, mid, self.config.safety.telemetry_max_age_s)
+            q_extra = None
             if u_i is None:
-                u_i = u_own
-            if not ekf.predict(u_i, self._twist_for(mid, est)):
+                # the own velocity of this step was not measured (the process was stopped:
+                # the vehicle flew on, then its failsafe braked it): the current one, with
+                # the variance of an unknown velocity inside the input box held since the
+                # last measured step (a frozen follower's State was 2.7 m off with a
+                # 0.2 m sigma after a 2 s SIGSTOP)
+                if self._own_blind_s == 0.0:
+                    self._own_ref = self._input_at(self._own_hist, mid, math.inf)
+                ref = u_own if self._own_ref is None else self._own_ref
+                u_i = 0.5 * ref
+                self._own_blind_s += ts
+                q_extra = self._blind_q(self._own_blind_s, ts, ref)
+                self._counters["ekf.own_input_missing_steps"] += 1
+            else:
+                self._own_blind_s = 0.0
+            if not ekf.predict(u_i, self._twist_for(mid, est), q_extra=q_extra):
                 self._counters["ekf.predict_failed"] += 1
                 return
             self._update_ranges(ekf, now)

@@ -1414,19 +1414,27 @@ class DecentralizedEKF(_FilterBase):
         return prior_info_z(self.P_i, float(self.x[3]))
 
     # filter steps ------------------------------------------------------------------------
-    def predict(self, u_i, u_leader, dt_s: float | None = None) -> bool:
+    def predict(self, u_i, u_leader, dt_s: float | None = None, q_extra=None) -> bool:
         """Advance by one ZOH step (default Ts) with the robot's and the leader's body twists.
 
-        Returns False (and changes nothing) if an input is non-finite or the result is not
-        usable.
+        ``q_extra`` (4, 4), symmetric positive semi-definite: process noise added to this
+        step's (an input that was not measured, e.g. the own velocity while the process was
+        stopped).  Returns False (and changes nothing) if an input is non-finite, ``q_extra``
+        is not a finite symmetric PSD 4 x 4 matrix, or the result is not usable.
         """
         dt = self.config.ts_s if dt_s is None else float(dt_s)
         u_i = np.asarray(u_i, dtype=float)
         u_leader = np.asarray(u_leader, dtype=float)
         if not (dt > 0 and math.isfinite(dt) and np.all(np.isfinite(u_i)) and np.all(np.isfinite(u_leader))):
             return False
-        return self._predict_step(ZohGroupStep(np.stack([u_leader, u_i]), dt),
-                                  self.config.q_robot(dt), dt)
+        Q = self.config.q_robot(dt)
+        if q_extra is not None:
+            q = np.asarray(q_extra, dtype=float)
+            if q.shape != (KAPPA, KAPPA) or not np.all(np.isfinite(q)) or \
+                    not np.allclose(q, q.T) or np.linalg.eigvalsh(0.5 * (q + q.T)).min() < -1e-12:
+                return False
+            Q = Q + 0.5 * (q + q.T)
+        return self._predict_step(ZohGroupStep(np.stack([u_leader, u_i]), dt), Q, dt)
 
     def update(self, measurements: Sequence[RangeMeasurement]) -> UpdateResult:
         """Iterated update with the ranges of one time step (see the class docstring)."""

@@ -258,6 +258,37 @@ def test_a_frozen_daemon_is_not_waited_for_and_rejoins_after_sigcont(freeze_run)
     assert res.record["min_distance_m"] >= YL_M
 
 
+def _leader_frame_at(rec, t_mission_s, vid):
+    tt, tq, th = rec["truth_t"], rec["truth_poses"], float(rec["t_handover"])
+    k = min(int(np.searchsorted(tt, th + t_mission_s)), len(tt) - 1)
+    p1, pi = tq[k, 0], tq[k, vid - 1]
+    d = pi[:3] - p1[:3]
+    c, s = math.cos(p1[3]), math.sin(p1[3])
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2],
+                     (pi[3] - p1[3] + math.pi) % (2 * math.pi) - math.pi])
+
+
+def test_a_frozen_followers_estimate_after_sigcont_holds_its_error(freeze_run):
+    """After the 2 s SIGSTOP the EKF catches up step by step with the leader's twists that
+    arrived meanwhile (not one long prediction with the last twist held: the leader turned
+    at up to 0.8 rad/s; that put the first State 3.9 m and 2.4 rad off, NEES 2700), and the
+    steps whose own velocity was not measured carry its uncertainty (without it: 2.7 m off
+    with a 0.2 m sigma, NEES 136).  So the first State after SIGCONT holds its error: NEES
+    below the 99.9 % point of chi2(4) (18.5), and so does the State 1 s later."""
+    _, faults, rec = freeze_run
+    c = faults["daemons"]["2"]["counters"]
+    assert c.get("ekf.catchup_jumps", 0) == 0 and c.get("ekf.catchup_steps", 0) >= 30, c
+    assert c.get("ekf.own_input_missing_steps", 0) > 0, c
+    m = rec["state_vehicle"] == 2
+    t_s = rec["state_t"][m] - float(rec["t_handover"])
+    xs, Ps = rec["state_x_hat"][m], rec["state_P"][m]
+    for t_check in (5.0, 6.0):
+        k = int(np.argmax(t_s >= t_check - 0.1))
+        e = xs[k] - _leader_frame_at(rec, t_s[k], 2)
+        e[3] = (e[3] + math.pi) % (2 * math.pi) - math.pi
+        assert e @ np.linalg.solve(Ps[k], e) < 18.47, (t_s[k], e, np.sqrt(np.diag(Ps[k])))
+
+
 def test_range_dropouts_and_outliers_are_injected_and_counted(freeze_run):
     res, faults, _ = freeze_run
     by = {f["kind"]: f for f in faults["faults"]}

@@ -621,3 +621,20 @@ def test_batch_closed_form_equals_step_by_step_propagation_and_finite_difference
         d[c] = eps
         fd = (prob.ranges(x0 + d)[0] - prob.ranges(x0 - d)[0]) / (2 * eps)
         assert np.allclose(fd, H[:, c], atol=1e-8)
+
+
+def test_extra_process_noise_adds_to_the_predicted_covariance_and_bad_noise_changes_nothing():
+    """predict(..., q_extra): P' = F P F^T + Q + q_extra; the mean is the same (the noise is
+    additive); q_extra not a finite symmetric PSD 4 x 4 matrix returns False, unchanged."""
+    u_i, u_1 = np.array([0.4, -0.2, 0.1, 0.3]), np.array([0.5, 0.1, 0.0, -0.2])
+    a = DecentralizedEKF(1, [3.0, 1.0, 0.0, 0.7])
+    b = DecentralizedEKF(1, [3.0, 1.0, 0.0, 0.7])
+    q = np.diag([0.01, 0.02, 0.03, 0.04])
+    assert a.predict(u_i, u_1) and b.predict(u_i, u_1, q_extra=q)
+    assert np.array_equal(a.x, b.x)
+    assert np.allclose(b.P - a.P, q, atol=1e-15)
+    for bad in (np.diag([0.1, 0.1, -0.1, 0.1]), np.full((4, 4), np.nan),
+                np.triu(np.ones((4, 4))), np.eye(3)):
+        x, P = b.x.copy(), b.P.copy()
+        assert not b.predict(u_i, u_1, q_extra=bad)
+        assert np.array_equal(b.x, x) and np.array_equal(b.P, P)
