@@ -99,8 +99,12 @@ JOIN_PROBE_SPEED_M_S = 0.5
 #: its height): with everyone near one height the ranges cannot tell z from -z (the mirror
 #: image about the neighbours' plane), and the own height change can
 JOIN_PROBE_CLIMB_M_S = 0.3
-#: EKF steps without a measured own twist: the unknown input's sigma floor per component
-#: (m/s, rad/s), beside half the last measured twist (Daemon._blind_q)
+#: EKF steps without a measured own twist (the whole process stopped, its setpoint stream
+#: too): the vehicle is taken to fly on at its last measured twist for this long (PX4's
+#: COM_OF_LOSS_T default, REFERENCE.md), then to be stopped by its failsafe
+BLIND_FLY_ON_S = 1.0
+#: ... with an unknown input of this sigma floor per component (m/s, rad/s), beside half the
+#: last measured twist (Daemon._blind_q)
 BLIND_SIGMA_FLOOR = 0.1
 #: samples of the own and leader twists kept (at the loop's 20 Hz: 10 s)
 _INPUT_HIST_LEN = 200
@@ -920,9 +924,10 @@ class Daemon:
     def _blind_q(self, blind_s: float, ts: float, ref: np.ndarray) -> np.ndarray:
         """Extra process noise of one step ``blind_s`` into a stretch without own velocity
         measurements.  The vehicle flew on at its last measured twist ``ref`` and then its
-        failsafe braked it to zero: the step's input is taken as ``ref / 2``, an unknown
-        constant with one sigma ``|ref| / 2 + BLIND_SIGMA_FLOOR`` per component over the
-        stretch, so the variance grows as (sigma t)^2."""
+        failsafe braked it to zero (the step's input: ``ref`` for BLIND_FLY_ON_S, then
+        zero); the error of that is an unknown constant with one sigma
+        ``|ref| / 2 + BLIND_SIGMA_FLOOR`` per component over the stretch, so the variance
+        grows as (sigma t)^2."""
         sigma = 0.5 * np.abs(np.asarray(ref, dtype=float)) + BLIND_SIGMA_FLOOR
         inc = blind_s ** 2 - max(blind_s - ts, 0.0) ** 2
         return np.diag(sigma ** 2 * inc)
@@ -1050,7 +1055,9 @@ class Daemon:
                 if self._own_blind_s == 0.0:
                     self._own_ref = self._input_at(self._own_hist, mid, math.inf)
                 ref = u_own if self._own_ref is None else self._own_ref
-                u_i = 0.5 * ref
+                # flying on at its last setpoint until the autopilot's offboard-loss
+                # timeout, then braked by its failsafe
+                u_i = ref if self._own_blind_s < BLIND_FLY_ON_S else np.zeros(4)
                 self._own_blind_s += ts
                 q_extra = self._blind_q(self._own_blind_s, ts, ref)
                 self._counters["ekf.own_input_missing_steps"] += 1
