@@ -1047,16 +1047,13 @@ class Daemon:
             u_i = self._input_at(self._own_hist, mid, self.config.safety.telemetry_max_age_s)
             q_extra = None
             if u_i is None:
-                # the own velocity of this step was not measured (the process was stopped:
-                # the vehicle flew on, then its failsafe braked it): the current one, with
-                # the variance of an unknown velocity inside the input box held since the
-                # last measured step (a frozen follower's State was 2.7 m off with a
-                # 0.2 m sigma after a 2 s SIGSTOP)
+                # the own velocity of this step was not measured (the process was stopped,
+                # its setpoint stream too): the last measured twist, then zero, with the
+                # variance of that guess (_blind_q; without it a frozen follower's State
+                # was 2.7 m off with a 0.2 m sigma after a 2 s SIGSTOP)
                 if self._own_blind_s == 0.0:
                     self._own_ref = self._input_at(self._own_hist, mid, math.inf)
                 ref = u_own if self._own_ref is None else self._own_ref
-                # flying on at its last setpoint until the autopilot's offboard-loss
-                # timeout, then braked by its failsafe
                 u_i = ref if self._own_blind_s < BLIND_FLY_ON_S else np.zeros(4)
                 self._own_blind_s += ts
                 q_extra = self._blind_q(self._own_blind_s, ts, ref)
