@@ -32,9 +32,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from flight.link import LinkConfig
 from planner.config import DaemonSection, PlanningSection, SafetySection
+from planner.model import leader_frame_state
 from sim.autopilot import AutopilotConfig
 from sim.faults import (ClockJumpFault, FreezeFault, KillFault, MavlinkLossFault,
                         RangeDropoutFault, RangeOutlierFault, SolverFault, ZenohFault,
@@ -259,13 +261,10 @@ def test_a_frozen_daemon_is_not_waited_for_and_rejoins_after_sigcont(freeze_run)
 
 
 def _leader_frame_at(rec, t_mission_s, vid):
-    tt, tq, th = rec["truth_t"], rec["truth_poses"], float(rec["t_handover"])
+    """Vehicle ``vid``'s true leader-frame state at ``t_mission_s`` (the recorded truth)."""
+    tt, th = rec["truth_t"], float(rec["t_handover"])
     k = min(int(np.searchsorted(tt, th + t_mission_s)), len(tt) - 1)
-    p1, pi = tq[k, 0], tq[k, vid - 1]
-    d = pi[:3] - p1[:3]
-    c, s = math.cos(p1[3]), math.sin(p1[3])
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2],
-                     (pi[3] - p1[3] + math.pi) % (2 * math.pi) - math.pi])
+    return leader_frame_state(rec["truth_poses"][k])[vid - 2]
 
 
 def test_a_frozen_followers_estimate_after_sigcont_holds_its_error(freeze_run):
@@ -286,7 +285,8 @@ def test_a_frozen_followers_estimate_after_sigcont_holds_its_error(freeze_run):
         k = int(np.argmax(t_s >= t_check - 0.1))
         e = xs[k] - _leader_frame_at(rec, t_s[k], 2)
         e[3] = (e[3] + math.pi) % (2 * math.pi) - math.pi
-        assert e @ np.linalg.solve(Ps[k], e) < 18.47, (t_s[k], e, np.sqrt(np.diag(Ps[k])))
+        assert e @ np.linalg.solve(Ps[k], e) < chi2.ppf(0.999, 4), (t_s[k], e,
+                                                                   np.sqrt(np.diag(Ps[k])))
 
 
 def test_range_dropouts_and_outliers_are_injected_and_counted(freeze_run):
