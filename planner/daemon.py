@@ -76,6 +76,14 @@ LOCKSTEP_SOLVE_TIMEOUT_S = 120.0
 #: planner.ports.LOCKSTEP_RESYNC_S for the next step repeats its last ack (a session was
 #: re-established: the ack may be lost); never otherwise (a copy is rejected as a replay)
 LOCKSTEP_ACK_REPEAT_WINDOW_S = 60.0
+#: lockstep: a message a neighbour's acknowledgement names and that has not arrived this
+#: long (wall) after the acknowledgement is taken as lost (``lockstep.named_lost``; the
+#: ack is then that neighbour's floor, as after its token came back).  A publisher sends
+#: the messages of a tick before its ack, over the same session, so in a healthy run they
+#: arrive within milliseconds of each other; only a session re-established in between loses
+#: them, and this daemon need not see the tokens go (its own freeze past the Zenoh lease
+#: in an 8-vehicle soak: 30 s waits at nearly every step, docs/reliability.md)
+LOCKSTEP_NAMED_LOST_S = 5.0
 
 # --- joining a flight in progress (docs/daemon.md, "Restart and rejoin")
 #: a neighbour's State within this long of the first tick whose trace(P) is below this share
@@ -390,6 +398,8 @@ class Daemon:
         self._first_ack: dict[int, TickAck] = {}   # the first ack received from each
         self._reappeared: set[int] = set()         # token went (and came): floors in _first_ack
         self._came_back_mono = -math.inf           # monotonic time a gone token last came back
+        self._ack_rx_mono: dict[int, dict[int, float]] = {}   # when each kept ack arrived
+        self._lost_floor: dict[int, TickAck] = {}  # acks whose named messages were lost
         self._acked_since_up: set[int] = set()
         self._went_away: set[int] = set()
         self._fence_state_t = -1.0                 # what this daemon published (own fences)
@@ -549,10 +559,13 @@ class Daemon:
             if isinstance(msg, TickAck):
                 acks = self._peer_acks.setdefault(vid, {})
                 acks[msg.step] = msg
+                rx = self._ack_rx_mono.setdefault(vid, {})
+                rx[msg.step] = time.monotonic()
                 self._acked_since_up.add(vid)
                 self._first_ack.setdefault(vid, msg)
                 for k in [k for k in acks if k < msg.step - _ACKS_KEPT]:
                     del acks[k]
+                    rx.pop(k, None)
             else:
                 self._peer_hist[msg.kind].setdefault(
                     vid, collections.deque(maxlen=64)).append(msg)
@@ -586,13 +599,18 @@ class Daemon:
         received from ``vid`` names (and anything older) is not waited for, it can never
         arrive (one publisher's messages on a key arrive in order); newer ones were
         published after it subscribed.  The same once ``vid``'s token has gone (a session
-        re-established: :meth:`_on_peer_leave`), from the first ack since it came back."""
+        re-established: :meth:`_on_peer_leave`), from the first ack since it came back, and
+        up to an ack whose messages were taken as lost (``LOCKSTEP_NAMED_LOST_S``)."""
         h = self._peer_hist
         late = (self._first_step or 0) > 0 or vid in self._reappeared
-        floor = self._first_ack.get(vid) if late else None
-        need_state = ack.state_t_s >= 0 and (floor is None or ack.state_t_s > floor.state_t_s)
-        need_twist = ack.twist_t_s >= 0 and (floor is None or ack.twist_t_s > floor.twist_t_s)
-        need_plan = ack.plan_seq > 0 and (floor is None or ack.plan_seq > floor.plan_seq)
+        floors = [f for f in (self._first_ack.get(vid) if late else None,
+                              self._lost_floor.get(vid)) if f is not None]
+        state_floor = max((f.state_t_s for f in floors), default=-math.inf)
+        twist_floor = max((f.twist_t_s for f in floors), default=-math.inf)
+        plan_floor = max((f.plan_seq for f in floors), default=-1)
+        need_state = ack.state_t_s >= 0 and ack.state_t_s > state_floor
+        need_twist = ack.twist_t_s >= 0 and ack.twist_t_s > twist_floor
+        need_plan = ack.plan_seq > 0 and ack.plan_seq > plan_floor
         if need_state and not any(m.t_s >= ack.state_t_s for m in h[Kind.STATE].get(vid, ())):
             return False
         if need_twist and not any(m.t_s >= ack.twist_t_s for m in h[Kind.TWIST].get(vid, ())):
@@ -663,7 +681,19 @@ class Daemon:
                     if not acks or max(acks) < step - 1:
                         out.append(v)
                 elif not self._have_fenced(v, ack):
-                    out.append(v)
+                    rx = self._ack_rx_mono.get(v, {}).get(step - 1, math.inf)
+                    if time.monotonic() - rx < LOCKSTEP_NAMED_LOST_S:
+                        out.append(v)
+                        continue
+                    # its messages should have come with it: lost across a session
+                    # re-established (LOCKSTEP_NAMED_LOST_S); not waited for, nor older ones
+                    self._lost_floor[v] = ack
+                    self._counters["lockstep.named_lost"] += 1
+                    log.warning("lockstep step %d: messages vehicle %d's acknowledgement of "
+                                "step %d names (state t %.2f s, twist t %.2f s, plan %d) did "
+                                "not arrive within %.0f s of it: taken as lost", step, v,
+                                step - 1, ack.state_t_s, ack.twist_t_s, ack.plan_seq,
+                                LOCKSTEP_NAMED_LOST_S)
             return out
         deadline = time.monotonic() + LOCKSTEP_PEER_TIMEOUT_S
         with self._peer_cond:

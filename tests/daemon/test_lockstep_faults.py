@@ -180,6 +180,9 @@ def test_a_late_daemon_does_not_wait_for_messages_published_before_it_subscribed
     assert ls.d.counters().get("lockstep.peer_timeout", 0) == 0
 
 
+#: the lost-message wait the lost-Plan test runs with (planner.daemon's is 5 s): the wait it
+#: checks lasts at least 0.5 of it, the tick after it well within WAIT_S
+LOST_S = 2.0
 #: the resync period the next two tests run with (planner.ports.LOCKSTEP_RESYNC_S is 5 s)
 RESYNC_S = 1.0
 
@@ -268,6 +271,41 @@ def test_a_neighbour_back_after_its_token_went_is_not_waited_for_what_it_sent_me
                               np.zeros((4, 4)), 3))
     assert ls.acked(5, WAIT_S)
     assert ls.d.counters().get("lockstep.peer_timeout", 0) == 0
+
+
+def test_a_named_message_that_never_arrives_is_taken_as_lost_after_a_bounded_wait(
+        rig, monkeypatch):
+    """The 8-vehicle soak's freeze (docs/reliability.md, session 6): the thawed daemon did
+    not see its neighbours' tokens go, yet their Plans of the frozen time never arrived; their
+    acknowledgements kept naming them and it waited LOCKSTEP_PEER_TIMEOUT_S (30 s) at nearly
+    every step.  A message not there LOCKSTEP_NAMED_LOST_S after the ack that names it is
+    taken as lost (one bounded wait, counted); newer messages are waited for again."""
+    monkeypatch.setattr(daemon_mod, "LOCKSTEP_NAMED_LOST_S", LOST_S)
+    ls = Lockstep(rig, "lsfault8")
+    for k in range(3):
+        ls.step(k)
+    ls.step(3, peer_acks=False)
+    # the token stays up; its ack names Plan 5, which this daemon never receives
+    ls.peer.publish_tick(TickAck(1, 3, 3 * TS + 1e-6, -1.0, -1.0, 5))
+    ls.clock(4)
+    assert not ls.acked(4, 0.5 * LOST_S)
+    assert ls.acked(4, LOST_S + WAIT_S), ls.d.counters()
+    c = ls.d.counters()
+    assert c.get("lockstep.named_lost", 0) == 1 and c.get("lockstep.peer_timeout", 0) == 0, c
+    # the acks that go on naming it (until the next plan) cost no wait
+    for k in range(5, 8):
+        ls.peer.publish_tick(TickAck(1, k - 1, (k - 1) * TS + 1e-6, -1.0, -1.0, 5))
+        ls.clock(k)
+        assert ls.acked(k, WAITS_S), (k, ls.d.counters())
+    # a newer Plan named: waited for until it arrives, not taken as lost
+    ls.peer.publish_tick(TickAck(1, 7, 7 * TS + 1e-6, -1.0, -1.0, 6))
+    ls.clock(8)
+    assert not ls.acked(8, 0.5 * LOST_S)
+    ls.peer.publish_plan(Plan(1, 6, 8 * TS, 8.0, np.zeros((4, 6)), np.zeros(4),
+                              np.zeros((4, 4)), 3))
+    assert ls.acked(8, WAIT_S)
+    c = ls.d.counters()
+    assert c.get("lockstep.named_lost", 0) == 1 and c.get("lockstep.peer_timeout", 0) == 0, c
 
 
 if __name__ == "__main__":   # pragma: no cover
