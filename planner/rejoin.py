@@ -68,6 +68,17 @@ _KERNEL_INFLATION = 2.0     # each kernel's local covariance, widened
 #: plus the slack of their spread in time (4 steps of up to ~1 m/s relative speed)
 _SHELL_SIGMAS = 4.0
 _SHELL_SLACK_M = 0.25
+#: the ridge (fix_from_ranges): from each of the _RIDGE_BRANCHES heaviest minima, the
+#: least squares in everything but the yaw are followed once around the yaw circle in
+#: _RIDGE_STEPS steps (warm-started, at most _RIDGE_NFEV evaluations per unknown); each
+#: step is a proposal component along the ridge's local tangent.  The ridge's share of the
+#: first round's samples is _RIDGE_SHARE (taken from the modes'), later _DEFENSIVE_SHARE;
+#: a step's share is its Laplace mass, floored at _RIDGE_FLOOR of the largest
+_RIDGE_BRANCHES = 4
+_RIDGE_STEPS = 36
+_RIDGE_NFEV = 20
+_RIDGE_SHARE = 0.3
+_RIDGE_FLOOR = 0.01
 #: fix_yaw_from_probe: extra least-squares starts at +-_PROBE_START_SIGMAS along each axis of
 #: the position prior wider than _PROBE_WIDE_SIGMA_M; minima closer than _PROBE_SAME_MODE_M
 #: are one
@@ -385,6 +396,64 @@ def _anchor_chol(rs, anchor: int) -> np.ndarray:
         return np.linalg.cholesky((v_ * np.maximum(w_, 1e-9)) @ v_.T)
 
 
+def _ridge(residuals, jacobian, starts, n_par: int, max_nfev: int) -> list:
+    """Proposal components along the posterior's ridge in the yaw (:func:`fix_from_ranges`).
+
+    With the leader as the only anchor and a short probe, the ranges pin the position for
+    each yaw but hardly the yaw: the posterior is a thin curve through the 4-d state, a
+    yaw-dependent position, that the minima's components and the range shell rarely hit
+    (position NEES up to 370 in 3 dof in such windows, where a yaw quadrature gave 0.7-2.3).
+    From each start (a minimum, 4 or more unknowns) the least squares with the yaw held are
+    followed once around the circle; each step is a Student-t component with the position's
+    Gauss-Newton covariance and the ridge's tangent over one step of yaw.  Returns
+    components over x(t_0) (4-d), shares their floored Laplace masses (summing to 1)."""
+    step = 2 * math.pi / _RIDGE_STEPS
+    idx = [i for i in range(n_par) if i != 3]
+    out = []           # (x (4,), position covariance (3, 3), log mass)
+    for th_start in starts:
+        chain = []
+        th = np.asarray(th_start, float).copy()
+        for j in range(_RIDGE_STEPS):
+            yaw = float(th_start[3]) + j * step
+
+            def res(v, yaw=yaw):
+                full = np.insert(v, 3, yaw)
+                return residuals(full)[:-1]        # the yaw prior's row: constant here
+
+            def jac(v, yaw=yaw):
+                return np.delete(jacobian(np.insert(v, 3, yaw))[:-1], 3, axis=1)
+            try:
+                sol = least_squares(res, th[idx], jac=jac, method="lm",
+                                    max_nfev=_RIDGE_NFEV * (n_par - 1))
+                C = np.linalg.inv(sol.jac.T @ sol.jac)[:3, :3]
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            sign, logdet = np.linalg.slogdet(C)
+            if not (np.all(np.isfinite(sol.x)) and sign > 0):
+                continue
+            th = np.insert(sol.x, 3, yaw)
+            chain.append((th[:4].copy(), 0.5 * (C + C.T), -sol.cost + 0.5 * logdet))
+        for i, (x, C, lm) in enumerate(chain):
+            # the tangent dp/dyaw: central differences (one-sided at the chain's ends)
+            lo, hi = chain[max(i - 1, 0)][0], chain[min(i + 1, len(chain) - 1)][0]
+            dyaw = float(hi[3] - lo[3])
+            t = (hi[:3] - lo[:3]) / dyaw if dyaw > 0 else np.zeros(3)
+            out.append((x, C, t, lm))
+    if not out:
+        return []
+    lm = np.array([o[3] for o in out])
+    share = np.maximum(np.exp(lm - lm.max()), _RIDGE_FLOOR)
+    share /= share.sum()
+    comps = []
+    for (x, C, t, _), sh in zip(out, share):
+        P = np.zeros((4, 4))
+        P[:3, :3] = _MODE_INFLATION * C + np.outer(t, t) * step ** 2
+        P[:3, 3] = P[3, :3] = t * step ** 2
+        P[3, 3] = step ** 2
+        comps.append(_TComp(x, P, float(sh)))
+    return comps
+
+
 def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: float = 0.0,
                     pos_prior_sigma_m: float = 14.0, max_nfev: int = 60,
                     n_samples: int = 3000, n_kernels: int = 100,
@@ -588,7 +657,11 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
 
     def with_share(cs, share):
         return [_TComp(c.mu, c.C, share * c.share) for c in cs]
-    comps = with_share(mode_comps, 1.0 - _SHELL_SHARE) + [shell.weighted(_SHELL_SHARE)]
+    ridge = _ridge(residuals, jacobian, [th for _, th, _ in kept[:_RIDGE_BRANCHES]],
+                   n_par, max_nfev) if d == 4 else []
+    ridge_share = _RIDGE_SHARE if ridge else 0.0
+    comps = with_share(mode_comps, 1.0 - _SHELL_SHARE - ridge_share) + \
+        [shell.weighted(_SHELL_SHARE)] + with_share(ridge, ridge_share)
 
     def theta(s):
         return s if d == 4 else np.column_stack([s, np.full(len(s), yaw_guess)])
@@ -629,9 +702,9 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
             except np.linalg.LinAlgError:
                 C = G
             kern.append(_TComp(s_d[i], _KERNEL_INFLATION * 0.5 * (C + C.T),
-                               (1.0 - 2 * _DEFENSIVE_SHARE) / len(idx)))
+                               (1.0 - (3 if ridge else 2) * _DEFENSIVE_SHARE) / len(idx)))
         comps = kern + with_share(mode_comps, _DEFENSIVE_SHARE) + \
-            [shell.weighted(_DEFENSIVE_SHARE)]
+            [shell.weighted(_DEFENSIVE_SHARE)] + with_share(ridge, _DEFENSIVE_SHARE)
     w_is = np.concatenate([p_[0] for p_ in pool])
     w_is /= w_is.sum()
     x_end_s = np.concatenate([p_[1] for p_ in pool])

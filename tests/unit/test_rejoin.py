@@ -405,3 +405,122 @@ def _resimulate(pose0, tw):
             p[:, 3] += h * tw[k, :, 3]
         poses[k + 1] = p
     return poses, tw
+
+
+def _leader_only_probe_window(seed):
+    """The daemon rejoin test's weak geometry (tests/daemon/test_rejoin.py): the leader
+    circling at 0.3 m/s and 0.15 rad/s (from a random point of its circle), the only anchor;
+    the follower 4.7 m away, 0.8 m below, hovering 2.5 s, then the probe (0.5 m/s forward
+    and 0.3 m/s up, ramped at 1 m/s^2, for 1.5 s each way), then 0.5 s of hover; both
+    directions of the pair ranged at every step (the daemon test's 20 Hz radio)."""
+    rng = np.random.default_rng(seed)
+    n_hover, n_probe, n_after = 50, 60, 10
+    K_ = n_hover + n_probe + n_after
+    tw = np.zeros((K_, 2, 4))
+    tw[:, 0] = [0.3, 0.0, 0.0, 0.15]
+    t_p = (np.arange(K_) - n_hover) * DT
+    half = 0.5 * n_probe * DT
+    probe = (t_p >= 0) & (t_p < 2 * half)
+    out, back = t_p < half, t_p - half
+
+    def ramp(t, v):                          # 1 m/s^2 to speed v
+        return v * np.clip(t / v, 0.0, 1.0)
+    tw[:, 1, 0] = np.where(probe, np.where(out, ramp(t_p, 0.5), -ramp(back, 0.5)), 0.0)
+    tw[:, 1, 2] = np.where(probe, np.where(out, ramp(t_p, 0.3), -ramp(back, 0.3)), 0.0)
+    ph = rng.uniform(0.0, 2 * math.pi)
+    lead0 = [2 * math.sin(ph), 2 - 2 * math.cos(ph), 0.0, ph]
+    poses, _ = _resimulate(np.array([lead0, [3.5, -1.0, -0.8, 0.3]]), tw)
+    rs = []
+    for k in range(K_ + 1):
+        d = float(np.linalg.norm(poses[k, 1, :3] - poses[k, 0, :3]))
+        rs.extend(WindowRange(k, d + rng.normal(0.0, math.sqrt(WEAK_R_VAR)), WEAK_R_VAR, 0)
+                  for _ in range(2))
+    return tw, rs, leader_frame(poses[K_, 0], poses[K_, 1])
+
+
+def _yaw_quadrature(tw, rs, n_yaw=72, n_starts=20, s_pos=14.0):
+    """An independent posterior of a leader-only window: for each of ``n_yaw`` yaws, the
+    position by least squares from ``n_starts`` directions on the first range's sphere,
+    each minimum weighted by its Laplace mass and the module's priors.  Returns the mean and
+    covariance at the window's end (yaw unwrapped about the mean)."""
+    from scipy.optimize import least_squares
+    model = WindowModel(tw, DT)
+    ks = np.array([r.k for r in rs])
+    zs = np.array([r.range_m for r in rs])
+    w = 1.0 / math.sqrt(rs[0].var_m2)
+    radius = float(np.mean(zs[ks <= 4]))
+    dirs = np.random.default_rng(0).normal(size=(n_starts, 3))
+    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+    ends, covs, logw = [], [], []
+    for yaw in -math.pi + (np.arange(n_yaw) + 0.5) * 2 * math.pi / n_yaw:
+        c, s = math.cos(yaw), math.sin(yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        shift = model.e[ks] @ R.T - model.f[ks]
+
+        def res(p):
+            q = np.einsum("mij,j->mi", model.M[ks], p) + shift
+            return np.concatenate([(np.linalg.norm(q, axis=1) - zs) * w, p / s_pos])
+        found = []
+        for u in dirs:
+            sol = least_squares(res, model.M[0].T @ (radius * u - shift[0]), method="lm")
+            if any(np.linalg.norm(sol.x - f) < 0.05 for f in found):
+                continue
+            found.append(sol.x)
+            C = np.linalg.inv(sol.jac.T @ sol.jac)
+            ends.append(model.state(np.array([*sol.x, yaw]), model.K))
+            covs.append(model.M[-1] @ C @ model.M[-1].T)
+            logw.append(-sol.cost + 0.5 * np.linalg.slogdet(C)[1]
+                        - 0.5 * yaw ** 2 / YAW_UNINFORMED_VAR)
+    wt = np.exp(np.array(logw) - max(logw))
+    wt /= wt.sum()
+    ends = np.array(ends)
+    mu_yaw = math.atan2(wt @ np.sin(ends[:, 3]), wt @ np.cos(ends[:, 3]))
+    ends[:, 3] = mu_yaw + wrap_angle(ends[:, 3] - mu_yaw)
+    mean = wt @ ends
+    P = np.zeros((4, 4))
+    for wi, x, C in zip(wt, ends, covs):
+        P[:3, :3] += wi * C
+        P += wi * np.outer(x - mean, x - mean)
+    return mean, P
+
+
+def test_a_leader_only_window_with_a_short_probe_matches_a_yaw_quadrature():
+    """With the leader the only anchor and a 3 s probe, the posterior is a thin ridge in
+    (position, yaw): the ranges pin the position for each yaw, hardly the yaw.  Samples from
+    the minima and the range shell alone missed most of it; in this window the fix's
+    position covariance was so small that the truth's NEES was 373 (3 dof), where the
+    quadrature's is 2.3.  Now the fix follows the ridge (planner.rejoin._ridge): its
+    moments agree with a yaw quadrature's (72 yaws x 20 least-squares starts, Laplace in the
+    position): the position covariances' ratio within [1/2, 2] in every direction (the
+    sampler's estimate has an effective size >= 300, the quadrature 5 degree steps: both
+    within a few tens of percent) and the means within one sigma of the quadrature's."""
+    tw, rs, true = _leader_only_probe_window(38)
+    mean, P = _yaw_quadrature(tw, rs)
+    e_ref = mean[:3] - true[:3]
+    assert e_ref @ np.linalg.solve(P[:3, :3], e_ref) < chi2.ppf(0.999, 3)   # the reference
+    fix = fix_from_ranges(tw, DT, rs, seed=3)
+    L = np.linalg.cholesky(P[:3, :3])
+    ratio = np.linalg.eigvalsh(np.linalg.solve(L, np.linalg.solve(L, fix.P[:3, :3]).T))
+    assert 0.5 < ratio.min() and ratio.max() < 2.0, ratio
+    d = fix.x - mean
+    d[3] = wrap_angle(d[3])
+    assert d[:3] @ np.linalg.solve(P[:3, :3], d[:3]) < 1.0, (d, P)
+    assert abs(d[3]) < math.sqrt(P[3, 3]), (d, P[3, 3])
+
+
+def test_leader_only_windows_with_a_short_probe_give_honest_covariances_monte_carlo():
+    """12 such windows (the leader starting from 12 points of its circle): whatever the
+    posterior's shape, the truth's mean squared Mahalanobis distance is the dimension when
+    the covariance is the posterior's (E[e' P^-1 e] = trace(P^-1 Cov e)): the mean position
+    NEES is below the 99.9 % point of chi2(36) / 12 (5.3) and the mean squared yaw z below
+    that of chi2(12) / 12 (2.7).  Before the ridge: mean NEES 38 over these 12 (one 373)."""
+    nees, z2 = [], []
+    for seed in range(30, 42):
+        tw, rs, true = _leader_only_probe_window(seed)
+        fix = fix_from_ranges(tw, DT, rs, seed=3)
+        e = fix.x - true
+        e[3] = wrap_angle(e[3])
+        nees.append(float(e[:3] @ np.linalg.solve(fix.P[:3, :3], e[:3])))
+        z2.append(float(e[3] ** 2 / fix.P[3, 3]))
+    assert np.mean(nees) < chi2.ppf(0.999, 36) / 12, np.round(nees, 1)
+    assert np.mean(z2) < chi2.ppf(0.999, 12) / 12, np.round(z2, 2)
