@@ -90,6 +90,9 @@ LOCKSTEP_NAMED_LOST_S = 5.0
 #: of trace(P0) means the swarm's estimators have been running for a while
 JOIN_EVIDENCE_S = 1.0
 JOIN_CONVERGED_TRACE_SHARE = 0.25
+#: ... a State stamped up to this long after the first tick (two EKF periods: the
+#: neighbours' estimates as of this daemon's start)
+JOIN_STATE_LEAD_S = 0.1
 #: the window of ranges the pose is fixed from: at least / at most this long (s); a fix is
 #: tried every JOIN_RETRY_S and accepted once its largest position sigma is below
 #: JOIN_MAX_SIGMA_M (at the longest window: whatever it is, with its honest covariance)
@@ -841,11 +844,13 @@ class Daemon:
             with self._peer_lock:
                 self._nbr_plans.setdefault(msg.vehicle_id,
                                            collections.deque(maxlen=4)).append(msg)
-            # when it started planning, at the latest (a replan every T_r at most)
-            since = msg.t_start_s - (msg.seq - 1) * self.config.planner.replan_period_s
-            old = self._nbr_planning_since.get(msg.vehicle_id)
-            if old is None or since < old:
-                self._nbr_planning_since[msg.vehicle_id] = since
+            # when it started planning, from the first of its plans received (a replan
+            # every T_r): a later one's seq also counts the braking plans of failed solves
+            # and their retries (seven within 0.6 s at an 8-vehicle soak's start, which
+            # made three followers "join" a flight that was only starting)
+            if msg.vehicle_id not in self._nbr_planning_since:
+                self._nbr_planning_since[msg.vehicle_id] = \
+                    msg.t_start_s - (msg.seq - 1) * self.config.planner.replan_period_s
             self._nbr_plan_end = max(self._nbr_plan_end, msg.t_start_s + msg.duration_s)
 
     # ------------------------------------------------------------------ one step
@@ -1142,9 +1147,10 @@ class Daemon:
     def _join_decide(self, now: float, tel: VehicleTelemetry) -> None:
         """Is this follower joining a flight in progress (docs/daemon.md, "Restart and
         rejoin")?  Yes if its vehicle reports armed and either a neighbour's State within
-        JOIN_EVIDENCE_S of the first tick shows a converged estimate (trace(P) below
-        JOIN_CONVERGED_TRACE_SHARE of trace(P0)) or a neighbour has been planning since
-        T_r before the first tick.  No if the vehicle reports disarmed, or no evidence came
+        JOIN_EVIDENCE_S of the first tick, stamped at most JOIN_STATE_LEAD_S after it, shows
+        a converged estimate (trace(P) below JOIN_CONVERGED_TRACE_SHARE of trace(P0)) or a
+        neighbour has been planning since T_r before the first tick (from its first Plan
+        received).  No if the vehicle reports disarmed, or no evidence came
         within 2 T_r + a status period of the first tick."""
         t_first = self._t_first
         t_r = self.config.planner.replan_period_s
@@ -1152,6 +1158,10 @@ class Daemon:
             p0_tr = float(np.trace(self._est_cfg.p0()))
             for j, st in sorted(self._fresh_states(now).items()):
                 tr = float(np.trace(np.asarray(st.P, dtype=float)))
+                # its estimate as of this daemon's start (a State of up to JOIN_EVIDENCE_S
+                # later may have converged in that second: eight vehicles range a lot)
+                if st.t_s > t_first + JOIN_STATE_LEAD_S:
+                    continue
                 if j != self.vehicle_id and tr < JOIN_CONVERGED_TRACE_SHARE * p0_tr:
                     self._join_evidence = f"neighbour {j}'s estimate has converged (trace(P) {tr:.3f})"
                     break

@@ -195,3 +195,49 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     if nees >= chi2.ppf(0.999, 3):
         pytest.xfail(f"rejoin fix over-confident: NEES {nees:.1f}, error {err}, "
                      f"sigma_max {fix.pos_sigma_max_m:.2f} m, {fix.n_modes} modes")
+
+
+def test_a_daemon_started_with_its_swarm_does_not_take_the_start_for_a_flight_in_progress(rig):
+    """The 8-vehicle soak's start (docs/reliability.md, session 7): three followers "joined"
+    a flight that was only starting.  A neighbour's failed solves had published seven
+    braking plans within 0.6 s; their seq, read as one plan per T_r, dated its planning
+    12 s back.  And with many vehicles ranging, a neighbour's estimate can converge within
+    the daemon's first second.  Here the neighbours start with the daemon: Plans seq 1, then
+    2..7 at 0.1 s intervals with the same start (braking plans), and follower 2's State at
+    P0 until 0.3 s after the daemon's first tick, converged after.  The vehicle is armed
+    (SITL hands over in flight).  The daemon decides it is not joining and plans."""
+    cfg = config(swarm={"vehicle_ids": [1, 2, 3]},
+                 vehicles={"2": {"x0": list(POSES[2])}, "3": {"x0": list(POSES[3])}})
+    vehicles = {i: rig.vehicle(TrackingVehicle(i, POSES[i])) for i in (1, 2, 3)}
+    vehicles[3].armed = True
+    bus1, bus2 = rig.bus("startjoin", 1, leader_id=1), rig.bus("startjoin", 2, leader_id=1)
+    radio = ScriptedRadio(rig.bus("startjoin"), vehicles, seed=3).start()
+    rig.stack.callback(radio.stop)
+    p0 = cfg.estimation_config().p0()
+    stop = threading.Event()
+    first_tick = []
+
+    def neighbours():
+        t_plan = time.time()
+        seq = 0
+        while not stop.is_set():
+            t = time.time()
+            bus1.publish_twist(LeaderTwist(1, t, (0.0, 0.0, 0.0), 0.0))
+            converged = bool(first_tick) and t > first_tick[0] + 0.3
+            x2 = leader_frame(vehicles[1].pose_at(t), vehicles[2].pose_at(t))
+            bus2.publish_state(State(2, t, x2, P2 if converged else p0))
+            if seq < 7 and t >= t_plan + 0.1 * seq:
+                seq += 1
+                for b, vid in ((bus1, 1), (bus2, 2)):
+                    b.publish_plan(Plan(vid, seq, t_plan, 8.0, np.zeros((4, 6)), np.zeros(4),
+                                        P2, 3))
+            stop.wait(0.05)
+    th = threading.Thread(target=neighbours, daemon=True)
+    d = rig.daemon(3, cfg, vehicles[3], "startjoin")
+    th.start()
+    rig.stack.callback(lambda: (stop.set(), th.join(2.0)))
+    assert wait(lambda: d.counters().get("tick.count", 0) >= 1, 10.0)
+    first_tick.append(time.time())
+    # decided within 2 T_r + a status period of its first tick; it then plans
+    assert wait(lambda: d.counters().get("solve.accepted", 0) >= 1, 30.0), d.counters()
+    assert d.counters().get("join.started", 0) == 0, d.counters()
