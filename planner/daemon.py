@@ -105,6 +105,10 @@ JOIN_MAX_SIGMA_M = 1.0
 #: half of JOIN_PROBE_S, back for the other half (rate-limited; the range guard applies),
 #: and fixes position and yaw from the whole window
 JOIN_PROBE_S = 3.0
+#: ... flown also when the hover window's fix has a yaw sigma above this (rad): a vehicle
+#: drifting a few centimetres "observes" its yaw to ~1.2 rad, and such a fix (27 ranges
+#: over 2 s, position sigma 0.6 m) was 15.7 m off in an 8-vehicle soak
+JOIN_PROBE_YAW_SIGMA_RAD = 0.3
 JOIN_PROBE_SPEED_M_S = 0.5
 #: the probe also climbs at this speed in its first half and descends in its second (back to
 #: its height): with everyone near one height the ranges cannot tell z from -z (the mirror
@@ -1262,7 +1266,8 @@ class Daemon:
                 self._join_win = None
                 self._join_probe_t0 = None
             return
-        if not fix.yaw_observed and not w.get("probed"):
+        if not w.get("probed") and (not fix.yaw_observed or
+                                    fix.P[3, 3] > JOIN_PROBE_YAW_SIGMA_RAD ** 2):
             # the ranges of the hover are usable, the yaw is not observed: the probe, then a
             # fix from the whole window (the hover's position sigma is not waited for: with
             # everyone near one height it stays above JOIN_MAX_SIGMA_M, the mirror pair)
@@ -1273,8 +1278,8 @@ class Daemon:
             self._join_probe_t0 = t_probe
             w["next_try"] = max(w["t"], t_probe - self.config.estimation.lag) + JOIN_PROBE_S + 0.5
             self._counters["join.probes"] += 1
-            log.info("join: hover fix (sigma %.2f m), yaw unobserved: probing",
-                     fix.pos_sigma_max_m)
+            log.info("join: hover fix (sigma %.2f m), yaw sigma %.2f rad: probing",
+                     fix.pos_sigma_max_m, math.sqrt(fix.P[3, 3]))
             return
         if fix.pos_sigma_max_m > JOIN_MAX_SIGMA_M and not longest:
             return
