@@ -41,7 +41,7 @@ from planner.optimize import (LocalPlanner, NeighbourInfo, PlanResult, Role, adv
                               clearance_m, position_sigma_m)
 from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, Status, TickAck,
                                 WireError, is_fresh)
-from planner.rejoin import WindowRange, fix_from_ranges
+from planner.rejoin import YAW_UNINFORMED_VAR, WindowRange, fix_from_ranges
 from planner.ports import (AckedStep, Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort,
                            VehicleTelemetry)
 from planner.safety import RangeGuard, RangeGuardMonitor
@@ -971,6 +971,28 @@ class Daemon:
         inc = blind_s ** 2 - max(blind_s - ts, 0.0) ** 2
         return np.diag(sigma ** 2 * inc)
 
+    @staticmethod
+    def _gap_q(gap_s: float, own_ref: np.ndarray, lead_ref: np.ndarray,
+               x_hat: np.ndarray, yaw_var: float = 0.0) -> np.ndarray:
+        """Extra process noise of one prediction over ``gap_s`` in which neither twist is
+        known (a catch-up jump: a freeze whose leader twists were lost with the session).
+        Each twist is an unknown constant about the one assumed, sigma |ref| / 2 +
+        BLIND_SIGMA_FLOOR per component (as in :meth:`_blind_q`); the position's error
+        grows with both velocities' and with the leader's yaw-rate error turning the
+        frame about the leader (times the distance), the yaw's with both yaw rates'.
+        Without it a follower frozen 3 s in an 8-vehicle soak came back 3.4 m and 0.8 rad
+        off with NEES 260.  The yaw's variance is not grown past an angle's uniform
+        (``YAW_UNINFORMED_VAR``, given the current ``yaw_var``): beyond it means nothing."""
+        s_own = 0.5 * np.abs(np.asarray(own_ref, dtype=float)) + BLIND_SIGMA_FLOOR
+        s_lead = 0.5 * np.abs(np.asarray(lead_ref, dtype=float)) + BLIND_SIGMA_FLOOR
+        dist_xy = float(np.hypot(x_hat[0], x_hat[1]))
+        # body-frame sigmas in the leader's frame: the larger horizontal one on both axes
+        s_xy = s_own[:2].max() + s_lead[:2].max() + s_lead[3] * dist_xy
+        rate = np.array([s_xy, s_xy, s_own[2] + s_lead[2], s_own[3] + s_lead[3]])
+        q = (rate * gap_s) ** 2
+        q[3] = min(q[3], max(YAW_UNINFORMED_VAR - float(yaw_var), 0.0))
+        return np.diag(q)
+
     def _twists_cover(self, t_from: float, t_to: float, max_gap_s: float) -> bool:
         """The leader's twist history has samples over [t_from, t_to], none more than
         ``max_gap_s`` apart (nor from either end)."""
@@ -1075,9 +1097,17 @@ class Daemon:
         est = self.config.estimation
         if steps > _MAX_CATCHUP_STEPS and (steps > _INPUT_HIST_LEN or not self._twists_cover(
                 ekf.t_s, ekf.t_s + steps * ts, est.twist_max_age_s)):
-            # stalled, and what the leader did meanwhile is not known: one long prediction
+            # stalled, and what the leader did meanwhile is not known: one long prediction,
+            # with the leader's last twist held and the own input flown on for
+            # BLIND_FLY_ON_S (then the failsafe's zero), both unknown (_gap_q)
             self._counters["ekf.catchup_jumps"] += 1
-            ekf.predict(u_own, self._twist_for(ekf.t_s, est), dt_s=(steps - 1) * ts)
+            gap = (steps - 1) * ts
+            u_lead = self._twist_for(ekf.t_s, est)
+            ref = self._input_at(self._own_hist, ekf.t_s, math.inf)
+            ref = u_own if ref is None else ref
+            u_gap = ref * min(gap, BLIND_FLY_ON_S) / gap
+            ekf.predict(u_gap, u_lead, dt_s=gap,
+                        q_extra=self._gap_q(gap, ref, u_lead, ekf.x_hat_i, ekf.P_i[3, 3]))
             steps = 1
         elif steps > 2:                  # behind by more than a tick's jitter
             self._counters["ekf.catchup_steps"] += steps - 1

@@ -1,0 +1,89 @@
+"""The catch-up jump's process noise (``Daemon._gap_q``): a follower whose leader twists of a
+stall were lost predicts over the gap with the leader's last twist held and its own last
+twist flown on for BLIND_FLY_ON_S (then its failsafe's zero), each an unknown constant about
+the assumed one with sigma |ref| / 2 + BLIND_SIGMA_FLOOR per component.
+
+The truth is integrated independently (world-frame poses, 400 Euler substeps per second,
+not the EKF's ZOH step), with the true twists drawn from that stated uncertainty; the EKF's
+prediction over the whole gap (``DecentralizedEKF.predict(dt_s=gap, q_extra=...)``) must
+cover the truth: the frame turning about the leader with its unknown yaw rate is the
+nonlinear part the linear-growth sigma is argued to bound.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import chi2
+
+from planner.daemon import BLIND_FLY_ON_S, BLIND_SIGMA_FLOOR, Daemon
+from planner.estimation import DecentralizedEKF
+from planner.model import leader_frame_state, wrap_angle
+from planner.rejoin import YAW_UNINFORMED_VAR
+
+GAP_S = 3.0                      # the soak's freeze
+LEAD_REF = np.array([0.8, 0.0, 0.1, 0.5])      # the leader's last twist (FLU body; rad/s)
+OWN_REF = np.array([0.5, 0.3, 0.0, 0.2])       # the follower's last measured twist
+X0 = np.array([4.0, 2.0, -0.5, 0.7])           # its leader-frame state at the gap's start
+P0 = np.diag([0.02, 0.02, 0.03, 0.005])        # a converged estimate
+
+
+def _fly(pose, twist, seconds, n_sub=400):
+    p = np.array(pose, dtype=float)
+    h = seconds / max(1, round(n_sub * seconds))
+    for _ in range(max(1, round(n_sub * seconds))):
+        c, s = math.cos(p[3]), math.sin(p[3])
+        p[:3] += h * np.array([c * twist[0] - s * twist[1], s * twist[0] + c * twist[1],
+                               twist[2]])
+        p[3] += h * twist[3]
+    return p
+
+
+def _draws(rng, n):
+    s_lead = 0.5 * np.abs(LEAD_REF) + BLIND_SIGMA_FLOOR
+    s_own = 0.5 * np.abs(OWN_REF) + BLIND_SIGMA_FLOOR
+    for _ in range(n):
+        yield LEAD_REF + rng.normal(0.0, s_lead), OWN_REF + rng.normal(0.0, s_own)
+
+
+def _truth(lead_tw, own_tw, x0_err):
+    lead0 = np.array([0.0, 0.0, 5.0, 0.0])
+    x = X0 + x0_err
+    own0 = np.array([x[0], x[1], 5.0 + x[2], x[3]])
+    lead1 = _fly(lead0, lead_tw, GAP_S)
+    own1 = _fly(_fly(own0, own_tw, BLIND_FLY_ON_S), np.zeros(4), GAP_S - BLIND_FLY_ON_S)
+    return leader_frame_state(np.array([lead1, own1]))[0]
+
+
+def _nees(q_extra, draws):
+    out = []
+    rng = np.random.default_rng(5)
+    for lead_tw, own_tw in draws:
+        ekf = DecentralizedEKF(1, X0, P0)
+        u_gap = OWN_REF * min(GAP_S, BLIND_FLY_ON_S) / GAP_S
+        assert ekf.predict(u_gap, LEAD_REF, dt_s=GAP_S, q_extra=q_extra)
+        true = _truth(lead_tw, own_tw, rng.multivariate_normal(np.zeros(4), P0))
+        e = ekf.x_hat_i - true
+        e[3] = wrap_angle(e[3])
+        out.append(float(e @ np.linalg.solve(ekf.P_i, e)))
+    return np.array(out)
+
+
+def test_the_gap_noise_covers_a_leader_and_own_twist_unknown_over_the_gap_monte_carlo():
+    """200 draws: every NEES (4 dof) below the 99.9 % point of chi2(4) and the mean below 4
+    (the noise is argued as a bound: larger than the truth's spread); without it the same
+    draws are far outside (mean NEES above 100: the soak's NEES-260 State after a freeze)."""
+    draws = list(_draws(np.random.default_rng(11), 200))
+    q = Daemon._gap_q(GAP_S, OWN_REF, LEAD_REF, X0, P0[3, 3])
+    nees = _nees(q, draws)
+    assert nees.max() < chi2.ppf(0.999, 4), np.sort(nees)[-5:]
+    assert nees.mean() < 4.0, nees.mean()
+    assert _nees(None, draws).mean() > 100.0
+
+
+def test_the_gap_noise_never_grows_the_yaw_past_an_unknown_angle():
+    q = Daemon._gap_q(30.0, OWN_REF, LEAD_REF, X0, 0.5)
+    assert abs(q[3, 3] - (YAW_UNINFORMED_VAR - 0.5)) < 1e-12
+    assert np.all(np.diag(q)[:3] > 0) and np.allclose(q, np.diag(np.diag(q)))
+    assert Daemon._gap_q(30.0, OWN_REF, LEAD_REF, X0, 4.0)[3, 3] == 0.0
