@@ -109,6 +109,11 @@ JOIN_PROBE_S = 3.0
 #: drifting a few centimetres "observes" its yaw to ~1.2 rad, and such a fix (27 ranges
 #: over 2 s, position sigma 0.6 m) was 15.7 m off in an 8-vehicle soak
 JOIN_PROBE_YAW_SIGMA_RAD = 0.3
+#: a follower whose catch-up over a stall (leader twists lost) leaves its yaw variance
+#: above this share of an unknown angle's (YAW_UNINFORMED_VAR: sigma 1.62 rad) knows nothing
+#: of its yaw any more: it hovers and fixes its estimate from ranges again, as a daemon
+#: joining a flight in progress does (``ekf.lost``; docs/daemon.md)
+ESTIMATE_LOST_YAW_VAR_SHARE = 0.8
 JOIN_PROBE_SPEED_M_S = 0.5
 #: the probe also climbs at this speed in its first half and descends in its second (back to
 #: its height): with everyone near one height the ranges cannot tell z from -z (the mirror
@@ -415,6 +420,7 @@ class Daemon:
         self._engagement_ok = False
         # joining a flight in progress: "undecided" until the first ticks say (followers)
         self._join_state = "normal" if self.is_leader else "undecided"
+        self._lost_request: str | None = None     # set by the EKF: re-join (the loop acts)
         self._t_first: float | None = None
         self._join_evidence: str | None = None
         self._nbr_planning_since: dict[int, float] = {}   # neighbour -> its first plan (est.)
@@ -880,6 +886,8 @@ class Daemon:
             self._t_first = now
         if self._join_state == "undecided":
             self._join_decide(now, tel)
+        elif self._lost_request is not None and self._join_state != "joining":
+            self._rejoin(now, tel, self._lost_request)
         if not tel.link_alive:
             self._counters["link.not_alive_ticks"] += 1
         elif not self._stream_started:
@@ -1109,6 +1117,10 @@ class Daemon:
             ekf.predict(u_gap, u_lead, dt_s=gap,
                         q_extra=self._gap_q(gap, ref, u_lead, ekf.x_hat_i, ekf.P_i[3, 3]))
             steps = 1
+            yaw_var = float(ekf.P_i[3, 3])
+            if yaw_var > ESTIMATE_LOST_YAW_VAR_SHARE * YAW_UNINFORMED_VAR:
+                self._lost_request = (f"a {gap:.1f} s stall without the leader's twists "
+                                      f"left the yaw sigma at {math.sqrt(yaw_var):.2f} rad")
         elif steps > 2:                  # behind by more than a tick's jitter
             self._counters["ekf.catchup_steps"] += steps - 1
         for _ in range(steps):
@@ -1135,6 +1147,8 @@ class Daemon:
             self._update_ranges(ekf, now)
         x_hat, P = ekf.x_hat_i, _sym(ekf.P_i)
         self._est = (ekf.t_s, x_hat, P)      # one atomic assignment: what the loop reads
+        if self._lost_request is not None:
+            return                       # lost: not for neighbours to use (the loop re-joins)
         if self._join_state == "undecided" and self._join_evidence is not None:
             # a flight may be in progress (the vehicle's armed state is not known yet):
             # the take-off prior is not published for neighbours to use
@@ -1220,6 +1234,20 @@ class Daemon:
             return
         if now > t_first + 2.0 * t_r + self.config.daemon.status_period_s:
             self._join_state = "normal"
+
+    def _rejoin(self, now: float, tel: VehicleTelemetry, reason: str) -> None:
+        """The estimate is lost (:data:`ESTIMATE_LOST_YAW_VAR_SHARE`): hover and fix it from
+        ranges again, as when joining a flight in progress; no State is published until
+        then (neighbours stop using this vehicle's estimate), no plan is flown."""
+        self._lost_request = None
+        self._counters["ekf.lost"] += 1
+        self._counters["join.started"] += 1
+        self._join_state = "joining"
+        self._join_win = None
+        self._join_probe_t0 = None
+        self._slew_u, self._slew_t = self._own_twist(tel).copy(), now
+        self._slew_until_joined = True
+        log.warning("estimate lost (%s): hovering while it is fixed from ranges again", reason)
 
     def _join_step(self, now: float, u_own: np.ndarray) -> None:
         """Joining: extend the window of inputs and ranges to the EKF's grid time, and try
