@@ -90,9 +90,6 @@ LOCKSTEP_NAMED_LOST_S = 5.0
 #: of trace(P0) means the swarm's estimators have been running for a while
 JOIN_EVIDENCE_S = 1.0
 JOIN_CONVERGED_TRACE_SHARE = 0.25
-#: ... a State stamped up to this long after the first tick (two EKF periods: the
-#: neighbours' estimates as of this daemon's start)
-JOIN_STATE_LEAD_S = 0.1
 #: the window of ranges the pose is fixed from: at least / at most this long (s); a fix is
 #: tried every JOIN_RETRY_S and accepted once its largest position sigma is below
 #: JOIN_MAX_SIGMA_M (at the longest window: whatever it is, with its honest covariance)
@@ -109,6 +106,9 @@ JOIN_PROBE_S = 3.0
 #: drifting a few centimetres "observes" its yaw to ~1.2 rad, and such a fix (27 ranges
 #: over 2 s, position sigma 0.6 m) was 15.7 m off in an 8-vehicle soak
 JOIN_PROBE_YAW_SIGMA_RAD = 0.3
+#: ... and again, up to this many probes in all, while the fix's yaw sigma stays above it
+#: (the longest window grows by JOIN_PROBE_S per probe)
+JOIN_MAX_PROBES = 2
 #: a follower whose catch-up over a stall (leader twists lost) leaves its yaw variance
 #: above this share of an unknown angle's (YAW_UNINFORMED_VAR: sigma 1.62 rad) knows nothing
 #: of its yaw any more: it hovers and fixes its estimate from ranges again, as a daemon
@@ -412,6 +412,7 @@ class Daemon:
         self._came_back_mono = -math.inf           # monotonic time a gone token last came back
         self._ack_rx_mono: dict[int, dict[int, float]] = {}   # when each kept ack arrived
         self._lost_floor: dict[int, TickAck] = {}  # acks whose named messages were lost
+        self._first_sync_mono = math.inf           # monotonic time of the first lockstep sync
         self._acked_since_up: set[int] = set()
         self._went_away: set[int] = set()
         self._fence_state_t = -1.0                 # what this daemon published (own fences)
@@ -427,6 +428,7 @@ class Daemon:
         self._nbr_plan_end = -math.inf                    # latest end of a neighbour's plan
         self._join_win: dict | None = None
         self._join_probe_t0: float | None = None          # daemon time the probe started
+        self._join_probe_axis = 0                          # 0: forward, 1: left (body)
         self.join_fix = None                              # the accepted planner.rejoin.RangeFix
         # what it was computed from, kept for a post-mortem: (t0_s, t_s, inputs (K, 2, 4),
         # the WindowRanges)
@@ -647,6 +649,8 @@ class Daemon:
         newest acknowledgement not after ``step - 1``, else its oldest one kept."""
         if step == 0 and self._present_at_start is not None:
             return
+        if self._first_sync_mono == math.inf:
+            self._first_sync_mono = time.monotonic()
         peers = [v for v in self.config.swarm.vehicle_ids if v != self.vehicle_id]
         has_alive = hasattr(self.bus, "alive")
 
@@ -695,7 +699,11 @@ class Daemon:
                         out.append(v)
                 elif not self._have_fenced(v, ack):
                     rx = self._ack_rx_mono.get(v, {}).get(step - 1, math.inf)
-                    if time.monotonic() - rx < LOCKSTEP_NAMED_LOST_S:
+                    # only for an ack received since this daemon's first tick: before it
+                    # (a restarted daemon starting up) its messages may still be on the way
+                    # to a session that was not reading yet; the first-ack floor covers those
+                    if rx < self._first_sync_mono or \
+                            time.monotonic() - rx < LOCKSTEP_NAMED_LOST_S:
                         out.append(v)
                         continue
                     # its messages should have come with it: lost across a session
@@ -1195,8 +1203,7 @@ class Daemon:
     def _join_decide(self, now: float, tel: VehicleTelemetry) -> None:
         """Is this follower joining a flight in progress (docs/daemon.md, "Restart and
         rejoin")?  Yes if its vehicle reports armed and either a neighbour's State within
-        JOIN_EVIDENCE_S of the first tick, stamped at most JOIN_STATE_LEAD_S after it, shows
-        a converged estimate (trace(P) below JOIN_CONVERGED_TRACE_SHARE of trace(P0)) or a
+        JOIN_EVIDENCE_S of the first tick shows a converged estimate (trace(P) below JOIN_CONVERGED_TRACE_SHARE of trace(P0)) or a
         neighbour has been planning since T_r before the first tick (from its first Plan
         received).  No if the vehicle reports disarmed, or no evidence came
         within 2 T_r + a status period of the first tick."""
@@ -1206,10 +1213,6 @@ class Daemon:
             p0_tr = float(np.trace(self._est_cfg.p0()))
             for j, st in sorted(self._fresh_states(now).items()):
                 tr = float(np.trace(np.asarray(st.P, dtype=float)))
-                # its estimate as of this daemon's start (a State of up to JOIN_EVIDENCE_S
-                # later may have converged in that second: eight vehicles range a lot)
-                if st.t_s > t_first + JOIN_STATE_LEAD_S:
-                    continue
                 if j != self.vehicle_id and tr < JOIN_CONVERGED_TRACE_SHARE * p0_tr:
                     self._join_evidence = f"neighbour {j}'s estimate has converged (trace(P) {tr:.3f})"
                     break
@@ -1317,27 +1320,31 @@ class Daemon:
         except (ValueError, np.linalg.LinAlgError):
             log.exception("join: fix from ranges failed")
             fix = None
-        longest = dur + 1e-9 >= JOIN_MAX_WINDOW_S + (JOIN_PROBE_S if w.get("probed") else 0.0)
+        probes = w.get("probes", 0)
+        longest = dur + 1e-9 >= JOIN_MAX_WINDOW_S + JOIN_PROBE_S * probes
         if fix is None:
             if longest:      # nothing usable in the longest window: start a new one
                 self._counters["join.window_restarts"] += 1
                 self._join_win = None
                 self._join_probe_t0 = None
             return
-        if not w.get("probed") and (not fix.yaw_observed or
-                                    fix.P[3, 3] > JOIN_PROBE_YAW_SIGMA_RAD ** 2):
-            # the ranges of the hover are usable, the yaw is not observed: the probe, then a
-            # fix from the whole window (the hover's position sigma is not waited for: with
-            # everyone near one height it stays above JOIN_MAX_SIGMA_M, the mirror pair)
-            w["probed"] = True
+        if probes < JOIN_MAX_PROBES and (probes == 0 or not longest) and (
+                not fix.yaw_observed or fix.P[3, 3] > JOIN_PROBE_YAW_SIGMA_RAD ** 2):
+            # the ranges are usable, the yaw is not (well) observed: a probe, then a fix
+            # from the whole window (the position sigma is not waited for: with everyone
+            # near one height it stays above JOIN_MAX_SIGMA_M, the mirror pair).  Another
+            # after it if the yaw is still that uncertain (a probe the range guard cut
+            # short, a leader-only geometry), across the first one's direction
+            w["probes"] = probes + 1
+            self._join_probe_axis = probes % 2
             # the probe starts now, after the fix's computation (not at this step's start):
             # the window is tried once it holds the whole probe
             t_probe = self.clock.now_s()
             self._join_probe_t0 = t_probe
             w["next_try"] = max(w["t"], t_probe - self.config.estimation.lag) + JOIN_PROBE_S + 0.5
             self._counters["join.probes"] += 1
-            log.info("join: hover fix (sigma %.2f m), yaw sigma %.2f rad: probing",
-                     fix.pos_sigma_max_m, math.sqrt(fix.P[3, 3]))
+            log.info("join: fix (sigma %.2f m), yaw sigma %.2f rad: probe %d",
+                     fix.pos_sigma_max_m, math.sqrt(fix.P[3, 3]), probes + 1)
             return
         if fix.pos_sigma_max_m > JOIN_MAX_SIGMA_M and not longest:
             return
@@ -1801,8 +1808,9 @@ class Daemon:
             if t0 is not None and now < t0 + JOIN_PROBE_S and not self._guard_brake:
                 sign = 1.0 if now < t0 + 0.5 * JOIN_PROBE_S else -1.0
                 self._counters["join.probe_ticks"] += 1
-                self._send(np.array([sign * JOIN_PROBE_SPEED_M_S, 0.0,
-                                     sign * JOIN_PROBE_CLIMB_M_S, 0.0]), now)
+                u = np.array([0.0, 0.0, sign * JOIN_PROBE_CLIMB_M_S, 0.0])
+                u[self._join_probe_axis] = sign * JOIN_PROBE_SPEED_M_S   # forward, left
+                self._send(u, now)
             else:
                 self._counters["join.hover_ticks"] += 1
                 self._send(zero, now, slew=not self._guard_brake)

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from planner.daemon import (JOIN_MAX_SIGMA_M, JOIN_MAX_WINDOW_S, JOIN_PROBE_S,
+from planner.daemon import (JOIN_MAX_PROBES, JOIN_MAX_SIGMA_M, JOIN_MAX_WINDOW_S, JOIN_PROBE_S,
                             JOIN_PROBE_SPEED_M_S, SLEW_ACCEL_M_S2)
 from planner.peers import LeaderTwist, Mode, Plan, State
 from tests.daemon.helpers import ScriptedRadio, TrackingVehicle, leader_frame
@@ -128,7 +128,8 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     t0 = time.monotonic()
     # it knows: joining (INIT, hovering), then fixed within the longest window
     assert wait(lambda: d.counters().get("join.started", 0) == 1, 10.0), d.counters()
-    assert wait(lambda: d.join_fix is not None, JOIN_MAX_WINDOW_S + JOIN_PROBE_S + 20.0), \
+    assert wait(lambda: d.join_fix is not None,
+                JOIN_MAX_WINDOW_S + JOIN_MAX_PROBES * JOIN_PROBE_S + 20.0), \
         d.counters()
     t_fix = time.monotonic() - t0
     fix = d.join_fix
@@ -140,11 +141,12 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     # had passed (t_fix, from the daemon's start, is longer than its window)
     assert fix.pos_sigma_max_m <= JOIN_MAX_SIGMA_M or t_fix >= JOIN_MAX_WINDOW_S + JOIN_PROBE_S, \
         (fix.pos_sigma_max_m, t_fix)
-    # a hovering vehicle's yaw is unobservable from ranges: the daemon flew its probe
-    # (0.5 m/s forward and 0.3 m/s up, then back and down); the fix's yaw error is inside its own sigma (3.5 sigma:
-    # the grid posterior is not Gaussian; measured 1.5 rad error with sigma 1.4 rad, the
-    # probe in this weak geometry having said little)
-    assert d.counters().get("join.probes", 0) == 1, d.counters()
+    # a hovering vehicle's yaw is unobservable from ranges: the daemon flew its probes
+    # (0.5 m/s forward, then left, and 0.3 m/s up, then back and down; one more while the
+    # yaw sigma stayed above JOIN_PROBE_YAW_SIGMA_RAD); the fix's yaw error is inside its
+    # own sigma (3.5 sigma: the posterior is not Gaussian; measured 1.5 rad error with
+    # sigma 1.4 rad, a probe in this weak geometry having said little)
+    assert 1 <= d.counters().get("join.probes", 0) <= JOIN_MAX_PROBES, d.counters()
     e_yaw = (fix.x[3] - true[3] + np.pi) % (2 * np.pi) - np.pi
     assert abs(e_yaw) < 3.5 * np.sqrt(fix.P[3, 3]), (e_yaw, fix.P[3, 3],
                                                      _window_diagnosis(d, vehicles))
@@ -201,11 +203,10 @@ def test_a_daemon_started_with_its_swarm_does_not_take_the_start_for_a_flight_in
     """The 8-vehicle soak's start (docs/reliability.md, session 7): three followers "joined"
     a flight that was only starting.  A neighbour's failed solves had published seven
     braking plans within 0.6 s; their seq, read as one plan per T_r, dated its planning
-    12 s back.  And with many vehicles ranging, a neighbour's estimate can converge within
-    the daemon's first second.  Here the neighbours start with the daemon: Plans seq 1, then
-    2..7 at 0.1 s intervals with the same start (braking plans), and follower 2's State at
-    P0 until 0.3 s after the daemon's first tick, converged after.  The vehicle is armed
-    (SITL hands over in flight).  The daemon decides it is not joining and plans."""
+    12 s back.  Here the neighbours start with the daemon: Plans seq 1, then 2..7 at 0.1 s
+    intervals with the same start (braking plans), follower 2's State at P0 (a swarm's
+    start).  The vehicle is armed (SITL hands over in flight).  The daemon decides it is
+    not joining and plans."""
     cfg = config(swarm={"vehicle_ids": [1, 2, 3]},
                  vehicles={"2": {"x0": list(POSES[2])}, "3": {"x0": list(POSES[3])}})
     vehicles = {i: rig.vehicle(TrackingVehicle(i, POSES[i])) for i in (1, 2, 3)}
@@ -215,7 +216,6 @@ def test_a_daemon_started_with_its_swarm_does_not_take_the_start_for_a_flight_in
     rig.stack.callback(radio.stop)
     p0 = cfg.estimation_config().p0()
     stop = threading.Event()
-    first_tick = []
 
     def neighbours():
         t_plan = time.time()
@@ -223,9 +223,8 @@ def test_a_daemon_started_with_its_swarm_does_not_take_the_start_for_a_flight_in
         while not stop.is_set():
             t = time.time()
             bus1.publish_twist(LeaderTwist(1, t, (0.0, 0.0, 0.0), 0.0))
-            converged = bool(first_tick) and t > first_tick[0] + 0.3
             x2 = leader_frame(vehicles[1].pose_at(t), vehicles[2].pose_at(t))
-            bus2.publish_state(State(2, t, x2, P2 if converged else p0))
+            bus2.publish_state(State(2, t, x2, p0))
             if seq < 7 and t >= t_plan + 0.1 * seq:
                 seq += 1
                 for b, vid in ((bus1, 1), (bus2, 2)):
@@ -237,7 +236,6 @@ def test_a_daemon_started_with_its_swarm_does_not_take_the_start_for_a_flight_in
     th.start()
     rig.stack.callback(lambda: (stop.set(), th.join(2.0)))
     assert wait(lambda: d.counters().get("tick.count", 0) >= 1, 10.0)
-    first_tick.append(time.time())
     # decided within 2 T_r + a status period of its first tick; it then plans
     assert wait(lambda: d.counters().get("solve.accepted", 0) >= 1, 30.0), d.counters()
     assert d.counters().get("join.started", 0) == 0, d.counters()

@@ -345,7 +345,7 @@ def lease_freeze_run(tmp_path_factory):
     of simulation at least 12 s of wall time): the frozen daemon's session is re-established
     and the leader twists of the frozen time never reach it."""
     out = tmp_path_factory.mktemp("lease_freeze")
-    cfg = RunConfig(duration_s=24.0, seed=0, out_dir=str(out), speed=1.0,
+    cfg = RunConfig(duration_s=30.0, seed=0, out_dir=str(out), speed=1.0,
                     faults=(parse_fault("freeze:vehicle=3,at=2,for=12"),))
     res = SitlRun(cfg).run()
     return res, json.loads((out / "faults.json").read_text()), np.load(out / "recording.npz")

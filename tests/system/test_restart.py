@@ -16,9 +16,9 @@ barrier and the planning.  The bounds:
 * commands: the first setpoint after the restart is the vehicle's own velocity (within
   0.05 m/s: the telemetry is one 20 Hz sample old, the HOLD loop decelerates at
   <= 1.4 m/s^2 from the <= 0.2 m/s seen in HOLD); from then on consecutive setpoints (one per
-  50 ms of simulation time) differ by at most SLEW_ACCEL x 50 ms = 0.05 m/s until the
-  limiter has caught up with the plan (it is off after that, as before the kill), brakes
-  (a step to zero) excepted;
+  50 ms of simulation time) differ horizontally by at most SLEW_ACCEL x 50 ms = 0.05 m/s
+  until the limiter has caught up with the plan (it is off after that, as before the
+  kill), brakes (a step to zero) excepted (the vertical: the altitude floor clips it last);
 * no pair of vehicles closer than yl (1 m).
 """
 
@@ -32,7 +32,7 @@ import pytest
 from scipy.stats import chi2
 
 from planner.config import PlanningSection
-from planner.daemon import JOIN_MAX_SIGMA_M, SLEW_ACCEL_M_S2
+from planner.daemon import JOIN_MAX_PROBES, JOIN_MAX_SIGMA_M, SLEW_ACCEL_M_S2
 from planner.rejoin import YAW_UNINFORMED_VAR
 from sim.faults import RestartFault, check_faults, fault_spec, parse_fault
 from sim.runner import RunConfig, SitlRun
@@ -40,7 +40,7 @@ from sim.runner import RunConfig, SitlRun
 TS = RunConfig().clock_period_s
 YL_M = PlanningSection().collision_m
 T_KILL, AFTER = 2.0, 0.5
-DURATION = 16.0
+DURATION = 20.0   # the join: 2 s of hover, up to two 3 s probes, then plans
 
 
 def _leader_frame(tt, tq, t, vid):
@@ -102,10 +102,11 @@ def test_a_restarted_daemon_rejoins_with_an_honest_estimate_and_no_command_jump(
     assert e0[:3] @ np.linalg.solve(P0[:3, :3], e0[:3]) < chi2.ppf(0.999, 3), (e0, P0)
     assert math.sqrt(max(np.linalg.eigvalsh(P0[:3, :3]))) <= JOIN_MAX_SIGMA_M + 0.05
     # a hovering vehicle's yaw is observable from ranges only if its neighbours move
-    # enough during the window; otherwise the daemon probed (0.5 m/s forward and back,
-    # once at most): either way the fix's yaw is inside its own sigma
-    assert stats.get("join.probes", 0) <= 1, {k: v for k, v in stats.items()
-                                              if k.startswith("join")}
+    # enough during the window; otherwise the daemon probed (0.5 m/s forward and back, then
+    # left and back while the yaw sigma stayed above 0.3 rad): either way the fix's yaw is
+    # inside its own sigma
+    assert stats.get("join.probes", 0) <= JOIN_MAX_PROBES, {k: v for k, v in stats.items()
+                                                            if k.startswith("join")}
     assert P0[3, 3] < YAW_UNINFORMED_VAR                  # the probe said something
     assert abs(e0[3]) < 3.5 * math.sqrt(P0[3, 3]), (e0, P0[3, 3])
     # at the end: consistent and below 1 m
@@ -124,7 +125,10 @@ def test_a_restarted_daemon_rejoins_with_an_honest_estimate_and_no_command_jump(
     v_body = np.array([c * v_world[0] + s * v_world[1], -s * v_world[0] + c * v_world[1],
                        v_world[2]])
     assert np.linalg.norm(first - v_body) < 0.05, (first, v_body)
-    du = np.linalg.norm(np.diff(sp[k:, 1:4], axis=0), axis=1)
+    # horizontal: the altitude floor has the last word on a descent (it clips the vertical
+    # command after the limiter: in a 20 s mission vehicle 3 descended towards it at the
+    # end, and the floor's steps exceeded the limiter's)
+    du = np.linalg.norm(np.diff(sp[k:, 1:3], axis=0), axis=1)
     # a step to zero is a brake (the range guard's, a plan's expiry): never delayed, by
     # design, and the limiter goes on from it; so it is not counted (in one CI run the
     # guard tripped on a pair 13.6 s in, before the limiter had caught up)
