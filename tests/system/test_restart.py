@@ -124,7 +124,10 @@ def test_a_restarted_daemon_rejoins_with_an_honest_estimate_and_no_command_jump(
     c, s = math.cos(tq[kt, 2, 3]), math.sin(tq[kt, 2, 3])
     v_body = np.array([c * v_world[0] + s * v_world[1], -s * v_world[0] + c * v_world[1],
                        v_world[2]])
-    assert np.linalg.norm(first - v_body) < 0.05, (first, v_body)
+    assert np.linalg.norm(first - v_body) < 0.05, (
+        first, v_body, ts[k], {c: v for c, v in stats.items()
+                               if c.startswith(("join", "lockstep", "solve", "link"))},
+        [e[:2] for e in st3 if ev[1][0] <= e[0] <= ev[2][0] + 3.0])
     # horizontal: the altitude floor has the last word on a descent (it clips the vertical
     # command after the limiter: in a 20 s mission vehicle 3 descended towards it at the
     # end, and the floor's steps exceeded the limiter's)
