@@ -983,9 +983,15 @@ class Daemon:
         zero); the error of that is an unknown constant with one sigma
         ``|ref| / 2 + BLIND_SIGMA_FLOOR`` per component over the stretch, so the variance
         grows as (sigma t)^2."""
-        sigma = 0.5 * np.abs(np.asarray(ref, dtype=float)) + BLIND_SIGMA_FLOOR
+        sigma = Daemon._unknown_input_sigma(ref)
         inc = blind_s ** 2 - max(blind_s - ts, 0.0) ** 2
         return np.diag(sigma ** 2 * inc)
+
+    @staticmethod
+    def _unknown_input_sigma(ref) -> np.ndarray:
+        """Per-component sigma of a twist known only as "about ``ref``": |ref| / 2 +
+        BLIND_SIGMA_FLOOR (:meth:`_blind_q`, :meth:`_gap_q`)."""
+        return 0.5 * np.abs(np.asarray(ref, dtype=float)) + BLIND_SIGMA_FLOOR
 
     @staticmethod
     def _gap_q(gap_s: float, own_ref: np.ndarray, lead_ref: np.ndarray,
@@ -999,8 +1005,8 @@ class Daemon:
         Without it a follower frozen 3 s in an 8-vehicle soak came back 3.4 m and 0.8 rad
         off with NEES 260.  The yaw's variance is not grown past an angle's uniform
         (``YAW_UNINFORMED_VAR``, given the current ``yaw_var``): beyond it means nothing."""
-        s_own = 0.5 * np.abs(np.asarray(own_ref, dtype=float)) + BLIND_SIGMA_FLOOR
-        s_lead = 0.5 * np.abs(np.asarray(lead_ref, dtype=float)) + BLIND_SIGMA_FLOOR
+        s_own = Daemon._unknown_input_sigma(own_ref)
+        s_lead = Daemon._unknown_input_sigma(lead_ref)
         dist_xy = float(np.hypot(x_hat[0], x_hat[1]))
         # body-frame sigmas in the leader's frame: the larger horizontal one on both axes
         s_xy = s_own[:2].max() + s_lead[:2].max() + s_lead[3] * dist_xy
