@@ -107,8 +107,9 @@ JOIN_PROBE_S = 3.0
 #: over 2 s, position sigma 0.6 m) was 15.7 m off in an 8-vehicle soak
 JOIN_PROBE_YAW_SIGMA_RAD = 0.3
 #: ... and again, up to this many probes in all, while the fix's yaw sigma stays above it
-#: (the longest window grows by JOIN_PROBE_S per probe)
-JOIN_MAX_PROBES = 2
+#: (the longest window grows by JOIN_PROBE_S per probe; the second one goes left).  One:
+#: with two, the daemon rejoin test's slew check failed 2 of 18 runs (docs/daemon.md)
+JOIN_MAX_PROBES = 1
 #: a follower whose catch-up over a stall (leader twists lost) leaves its yaw variance
 #: above this share of an unknown angle's (YAW_UNINFORMED_VAR: sigma 1.62 rad) knows nothing
 #: of its yaw any more: it hovers and fixes its estimate from ranges again, as a daemon
