@@ -141,10 +141,9 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     # had passed (t_fix, from the daemon's start, is longer than its window)
     assert fix.pos_sigma_max_m <= JOIN_MAX_SIGMA_M or t_fix >= JOIN_MAX_WINDOW_S + JOIN_PROBE_S, \
         (fix.pos_sigma_max_m, t_fix)
-    # a hovering vehicle's yaw is unobservable from ranges: the daemon flew its probes
-    # (0.5 m/s forward, then left, and 0.3 m/s up, then back and down; one more while the
-    # yaw sigma stayed above JOIN_PROBE_YAW_SIGMA_RAD); the fix's yaw error is inside its
-    # own sigma (3.5 sigma: the posterior is not Gaussian; measured 1.5 rad error with
+    # a hovering vehicle's yaw is unobservable from ranges: the daemon flew its probe(s)
+    # (0.5 m/s forward and 0.3 m/s up, then back and down; at most JOIN_MAX_PROBES, a second
+    # one to the left); the fix's yaw error is inside its own sigma (3.5 sigma: the posterior is not Gaussian; measured 1.5 rad error with
     # sigma 1.4 rad, a probe in this weak geometry having said little)
     assert 1 <= d.counters().get("join.probes", 0) <= JOIN_MAX_PROBES, d.counters()
     e_yaw = (fix.x[3] - true[3] + np.pi) % (2 * np.pi) - np.pi

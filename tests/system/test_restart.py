@@ -102,9 +102,8 @@ def test_a_restarted_daemon_rejoins_with_an_honest_estimate_and_no_command_jump(
     assert e0[:3] @ np.linalg.solve(P0[:3, :3], e0[:3]) < chi2.ppf(0.999, 3), (e0, P0)
     assert math.sqrt(max(np.linalg.eigvalsh(P0[:3, :3]))) <= JOIN_MAX_SIGMA_M + 0.05
     # a hovering vehicle's yaw is observable from ranges only if its neighbours move
-    # enough during the window; otherwise the daemon probed (0.5 m/s forward and back, then
-    # left and back while the yaw sigma stayed above 0.3 rad): either way the fix's yaw is
-    # inside its own sigma
+    # enough during the window; otherwise the daemon probed (0.5 m/s forward and back, at
+    # most JOIN_MAX_PROBES times): either way the fix's yaw is inside its own sigma
     assert stats.get("join.probes", 0) <= JOIN_MAX_PROBES, {k: v for k, v in stats.items()
                                                             if k.startswith("join")}
     assert P0[3, 3] < YAW_UNINFORMED_VAR                  # the probe said something
