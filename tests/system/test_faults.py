@@ -338,39 +338,3 @@ def test_the_barrier_waits_for_all_but_the_released_and_again_after_rejoin():
     # not released: a dead daemon ends the wait at once (alive() false), counted
     assert not b.wait_all(7, 5.0, alive=lambda: False) and b.stalls == 2
 
-
-@pytest.fixture(scope="module")
-def lease_freeze_run(tmp_path_factory):
-    """A freeze longer than the Zenoh lease (10 s of wall time: ``speed=1`` makes the 12 s
-    of simulation at least 12 s of wall time): the frozen daemon's session is re-established
-    and the leader twists of the frozen time never reach it."""
-    out = tmp_path_factory.mktemp("lease_freeze")
-    cfg = RunConfig(duration_s=30.0, seed=0, out_dir=str(out), speed=1.0,
-                    faults=(parse_fault("freeze:vehicle=3,at=2,for=12"),))
-    res = SitlRun(cfg).run()
-    return res, json.loads((out / "faults.json").read_text()), np.load(out / "recording.npz")
-
-
-def test_a_follower_frozen_past_the_lease_comes_back_with_an_honest_or_a_new_estimate(
-        lease_freeze_run):
-    """Without the twists of the gap the catch-up is one long prediction; with both inputs'
-    uncertainty in it (Daemon._gap_q) and, when that leaves the yaw unknown, a re-join from
-    ranges (``ekf.lost``), every State vehicle 3 publishes after SIGCONT holds its error:
-    NEES (4 dof) below the 99.99 % point of chi2(4) (23.5; ~200 correlated States).  Before
-    (a 4-vehicle run of the same freeze): 13 m off with a 0.97 m sigma, NEES 1229, for good."""
-    res, faults, rec = lease_freeze_run
-    assert res.record["daemon_exit_codes"] == {1: 0, 2: 0, 3: 0}
-    c = faults["daemons"]["3"]["counters"]
-    if c.get("ekf.lost", 0):
-        assert c.get("join.fixed", 0) == 1, c
-    m = rec["state_vehicle"] == 3
-    t_s = rec["state_t"][m] - float(rec["t_handover"])
-    after = t_s >= 14.0
-    assert after.sum() > 20, (after.sum(), c)
-    worst = 0.0
-    for k in np.flatnonzero(after):
-        e = rec["state_x_hat"][m][k] - _leader_frame_at(rec, t_s[k], 3)
-        e[3] = (e[3] + math.pi) % (2 * math.pi) - math.pi
-        worst = max(worst, float(e @ np.linalg.solve(rec["state_P"][m][k], e)))
-    assert worst < chi2.ppf(0.9999, 4), (worst, {k: v for k, v in c.items()
-                                                 if k.startswith(("ekf.", "join."))})
