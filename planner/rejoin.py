@@ -24,8 +24,10 @@ squares problem in the state at the window's start:
   minima, then the posterior's mean and covariance by adaptive importance sampling (the
   anchors' errors integrated out exactly for ranges linearised in them): the proposal is
   Student-t components at the minima *and* a shell over the whole range sphere of the
-  first range, then kernels at resampled points with their local Gauss-Newton covariance,
-  the rounds pooled.  An ambiguity (a mirror image, a ring about the leader's path, a yaw
+  first range *and* components along the ridge in the yaw (the least squares with the
+  yaw held, followed around the circle from the heaviest minima: a leader-only window
+  with a short probe pins the position for each yaw but hardly the yaw), then kernels at
+  resampled points with their local Gauss-Newton covariance, the rounds pooled.  An ambiguity (a mirror image, a ring about the leader's path, a yaw
   the motion did not reveal) shows in ``P`` instead of being resolved by chance.  Why the
   shell: with the leader as the only anchor, moving in one horizontal plane, the problem is
   symmetric in z; its z = 0 plane is a critical point where the least squares stop (the
@@ -396,7 +398,7 @@ def _anchor_chol(rs, anchor: int) -> np.ndarray:
         return np.linalg.cholesky((v_ * np.maximum(w_, 1e-9)) @ v_.T)
 
 
-def _ridge(residuals, jacobian, starts, n_par: int, max_nfev: int) -> list:
+def _ridge(residuals, jacobian, starts, n_par: int) -> list:
     """Proposal components along the posterior's ridge in the yaw (:func:`fix_from_ranges`).
 
     With the leader as the only anchor and a short probe, the ranges pin the position for
@@ -409,7 +411,7 @@ def _ridge(residuals, jacobian, starts, n_par: int, max_nfev: int) -> list:
     components over x(t_0) (4-d), shares their floored Laplace masses (summing to 1)."""
     step = 2 * math.pi / _RIDGE_STEPS
     idx = [i for i in range(n_par) if i != 3]
-    out = []           # (x (4,), position covariance (3, 3), log mass)
+    out = []           # (x (4,), position covariance (3, 3), tangent (3,), log mass)
     for th_start in starts:
         chain = []
         th = np.asarray(th_start, float).copy()
@@ -658,7 +660,7 @@ def fix_from_ranges(inputs, dt_s: float, ranges, *, Q_step=None, yaw_guess: floa
     def with_share(cs, share):
         return [_TComp(c.mu, c.C, share * c.share) for c in cs]
     ridge = _ridge(residuals, jacobian, [th for _, th, _ in kept[:_RIDGE_BRANCHES]],
-                   n_par, max_nfev) if d == 4 else []
+                   n_par) if d == 4 else []
     ridge_share = _RIDGE_SHARE if ridge else 0.0
     comps = with_share(mode_comps, 1.0 - _SHELL_SHARE - ridge_share) + \
         [shell.weighted(_SHELL_SHARE)] + with_share(ridge, ridge_share)
