@@ -44,7 +44,7 @@ from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, St
 from planner.rejoin import YAW_UNINFORMED_VAR, WindowRange, fix_from_ranges
 from planner.ports import (AckedStep, Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort,
                            VehicleTelemetry)
-from planner.safety import RangeGuard, RangeGuardMonitor
+from planner.safety import RangeGuard, RangeGuardMonitor, SlewLimiter
 from planner.spline import InputSpline, PlanSequence
 
 __all__ = ["Daemon", "DaemonSnapshot", "SolveJob", "SolverWorker", "select_parent"]
@@ -434,9 +434,8 @@ class Daemon:
         # what it was computed from, kept for a post-mortem: (t0_s, t_s, inputs (K, 2, 4),
         # the WindowRanges)
         self.join_window: tuple | None = None
-        self._slew_u: np.ndarray | None = None            # rate-limited command (active if set)
-        self._slew_t: float | None = None
-        self._slew_until_joined = False
+        self._slew = SlewLimiter(SLEW_ACCEL_M_S2, SLEW_YAW_ACCEL_RAD_S2,
+                                 self.config.estimation.ts_s)     # after a join, re-engagement
         # the autopilot left external control (e.g. HOLD after a lost link): docs/daemon.md
         self._seen_external = False
         self._control_lost = False
@@ -1193,8 +1192,7 @@ class Daemon:
         if not self._control_lost:
             self._control_lost = True
             self._counters["vehicle.control_lost"] += 1
-            self._slew_u, self._slew_t = self._own_twist(tel).copy(), now
-            self._slew_until_joined = False
+            self._slew.engage(self._own_twist(tel), now)
             if self.config.safety.auto_engage and not self._engaging:
                 self._engaged = False          # the tick's engagement runs again
                 self._counters["engage.reengage"] += 1
@@ -1237,8 +1235,7 @@ class Daemon:
             self._join_state = "joining"
             self._counters["join.started"] += 1
             # the first setpoints continue from what the vehicle does now
-            self._slew_u, self._slew_t = self._own_twist(tel).copy(), now
-            self._slew_until_joined = True
+            self._slew.engage(self._own_twist(tel), now, hold=True)
             log.warning("joining a flight in progress (vehicle armed; %s): hovering while the "
                         "estimate is fixed from ranges", self._join_evidence)
             return
@@ -1255,8 +1252,7 @@ class Daemon:
         self._join_state = "joining"
         self._join_win = None
         self._join_probe_t0 = None
-        self._slew_u, self._slew_t = self._own_twist(tel).copy(), now
-        self._slew_until_joined = True
+        self._slew.engage(self._own_twist(tel), now, hold=True)
         log.warning("estimate lost (%s): hovering while it is fixed from ranges again", reason)
 
     def _join_step(self, now: float, u_own: np.ndarray) -> None:
@@ -1365,7 +1361,7 @@ class Daemon:
             self._mission_start_s = self._nbr_plan_end - pc.horizon_s   # the swarm's end
         self._join_win = None
         self._join_probe_t0 = None
-        self._slew_until_joined = False
+        self._slew.clear_hold()
         self._join_state = "joined"
         self._counters["join.fixed"] += 1
         log.warning("joined: estimate fixed from %d ranges over %.1f s: x %s, position sigma "
@@ -1884,55 +1880,45 @@ class Daemon:
 
     def _send(self, u: np.ndarray, now: float, slew: bool = True, release: bool = False) -> None:
         u = np.asarray(u, dtype=float)
-        if self._slew_u is not None:
+        clipped = False
+        if self._slew.active:
             if slew:
-                u = self._slewed(u, now, release)
+                # the limiter chases the command that will be flown, the floor's clip of the
+                # plan's: chasing a descent the floor held back, it never caught up (the
+                # daemon rejoin test's slew check, 30 s; planner.safety.SlewLimiter)
+                target, clipped = self._floor_clipped(u)
+                st = self._slew.step(target, now, release)
+                u = st.u
+                if st.released:
+                    self._counters["slew.caught_up"] += 1
+                else:
+                    self._counters["slew.limited_ticks"] += 1
             else:                      # a brake is never delayed; the limiter follows it
-                self._slew_u, self._slew_t = u.copy(), now
-        if self._floor is not None:    # the last word on a descent (planner.safety)
-            fc = self._floor.clip(float(u[2]), self._floor_alt_m)
-            if fc.clipped:
-                u = u.copy()
-                u[2] = fc.vz_up_m_s
-                self._counters["floor.clipped_ticks"] += 1
-                if self._floor_alt_m is None:
-                    self._counters["floor.no_altitude_ticks"] += 1
-                if self._slew_u is not None:       # the limiter follows the clipped command
-                    self._slew_u[2] = fc.vz_up_m_s
+                self._slew.follow(u, now)
+        u, clipped_now = self._floor_clipped(u)    # the last word on a descent
+        if clipped or clipped_now:
+            self._counters["floor.clipped_ticks"] += 1
+            if self._floor_alt_m is None:
+                self._counters["floor.no_altitude_ticks"] += 1
+        if clipped_now:                            # the limiter follows the clipped command
+            self._slew.follow(u, now)
         self._last_cmd = u
         try:
             self.link.update_setpoint(tuple(float(v) for v in u[:3]), float(u[3]), now)
         except ValueError:
             self._counters["command.rejected"] += 1
 
-    def _slewed(self, u: np.ndarray, now: float, release: bool) -> np.ndarray:
-        """Rate-limit the command (after a join or a re-engagement): at most
-        SLEW_ACCEL_M_S2 (linear, as a vector) and SLEW_YAW_ACCEL_RAD_S2 (yaw rate) of change
-        per second of the daemon's clock, and never more than one tick period's worth in
-        one tick: after a stalled tick (a loaded machine) the command moves one tick's step,
-        not the stall's (a 175 ms stall had put a 0.175 m/s step on the wire between two
-        50 ms stream periods); ticks that catch up after a stall change nothing more.  Off
-        again once it has caught up with a plan's command (``release``; not while joining
-        or hovering before the first plan)."""
-        ts_max = self.config.estimation.ts_s
-        ts = min(max(0.0, now - self._slew_t), ts_max) if self._slew_t is not None else ts_max
-        self._slew_t = now
-        d = u - self._slew_u
-        lim = SLEW_ACCEL_M_S2 * ts
-        lim_yaw = SLEW_YAW_ACCEL_RAD_S2 * ts
-        n = float(np.linalg.norm(d[:3]))
-        within = n <= lim + 1e-12 and abs(float(d[3])) <= lim_yaw + 1e-12   # one step away
-        if n > lim:
-            d[:3] *= lim / n
-        d[3] = float(np.clip(d[3], -lim_yaw, lim_yaw))
-        self._slew_u = self._slew_u + d
-        out = self._slew_u.copy()
-        if release and not self._slew_until_joined and within:
-            self._slew_u = None
-            self._counters["slew.caught_up"] += 1
-        else:
-            self._counters["slew.limited_ticks"] += 1
-        return out
+    def _floor_clipped(self, u: np.ndarray) -> tuple[np.ndarray, bool]:
+        """``u`` with its vertical command clipped by the altitude floor (planner.safety) at
+        the vehicle's last fresh altitude, and whether it was clipped."""
+        if self._floor is None:
+            return u, False
+        fc = self._floor.clip(float(u[2]), self._floor_alt_m)
+        if not fc.clipped:
+            return u, False
+        u = u.copy()
+        u[2] = fc.vz_up_m_s
+        return u, True
 
     def _engage_tick(self) -> None:
         """Lockstep: one step of the engagement (stream warm-up, OFFBOARD, arm), sent in

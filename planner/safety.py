@@ -26,6 +26,8 @@ the braking and the replanning.
 
 The altitude floor (:class:`AltitudeFloor`) is the vertical counterpart at the command
 layer: no descent command below a floor above home, braking from the vehicle's own height.
+The slew limiter (:class:`SlewLimiter`) bounds the change of the command after a join or a
+re-engagement.
 """
 
 from __future__ import annotations
@@ -34,7 +36,10 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-__all__ = ["RangeGuard", "GuardAction", "RangeGuardMonitor", "AltitudeFloor", "FloorClip"]
+import numpy as np
+
+__all__ = ["RangeGuard", "GuardAction", "RangeGuardMonitor", "AltitudeFloor", "FloorClip",
+           "SlewLimiter", "SlewStep"]
 
 
 @dataclass(frozen=True)
@@ -229,3 +234,84 @@ class AltitudeFloor:
         if vz < -vmax:
             return FloorClip(-vmax, True, vmax)
         return FloorClip(vz, False, vmax)
+
+
+@dataclass(frozen=True)
+class SlewStep:
+    """One command through the :class:`SlewLimiter`: the command to send (vx, vy, vz m/s,
+    yaw rate rad/s), whether the limiter changed it, and whether it released (caught up)."""
+
+    u: np.ndarray
+    limited: bool
+    released: bool
+
+
+class SlewLimiter:
+    """Rate limit on a velocity / yaw-rate command after a join or a re-engagement.
+
+    At most ``accel_m_s2`` of change of the linear command (as a vector) and
+    ``yaw_accel_rad_s2`` of the yaw rate per second of the caller's clock, and never more
+    than ``max_step_s`` worth in one step: after a stalled tick (a loaded machine) the
+    command moves one tick's step, not the stall's.  Engaged from the vehicle's measured
+    twist (:meth:`engage`); released once it is within one step of the target it was given
+    with ``release=True`` and no hold is on (:meth:`engage` with ``hold``, cleared by
+    :meth:`clear_hold`).  A brake is never delayed: :meth:`follow` sets the limiter to it.
+
+    The target given is the command that will be flown (after the altitude floor's clip):
+    chasing a descent the floor holds back, it would never catch up.
+    """
+
+    def __init__(self, accel_m_s2: float, yaw_accel_rad_s2: float, max_step_s: float) -> None:
+        for name, value in (("accel_m_s2", accel_m_s2), ("yaw_accel_rad_s2", yaw_accel_rad_s2),
+                            ("max_step_s", max_step_s)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"SlewLimiter.{name}: must be finite and > 0, got {value!r}")
+        self.accel_m_s2 = float(accel_m_s2)
+        self.yaw_accel_rad_s2 = float(yaw_accel_rad_s2)
+        self.max_step_s = float(max_step_s)
+        self._u: np.ndarray | None = None
+        self._t: float | None = None
+        self._hold = False
+
+    @property
+    def active(self) -> bool:
+        return self._u is not None
+
+    def engage(self, u_from: np.ndarray, now_s: float, hold: bool = False) -> None:
+        """Start limiting from ``u_from`` (the vehicle's measured twist); with ``hold`` it
+        does not release until :meth:`clear_hold`."""
+        u = np.asarray(u_from, dtype=float).copy()
+        if u.shape != (4,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"SlewLimiter.engage: need 4 finite values, got {u_from!r}")
+        self._u, self._t, self._hold = u, float(now_s), bool(hold)
+
+    def clear_hold(self) -> None:
+        self._hold = False
+
+    def follow(self, u: np.ndarray, now_s: float) -> None:
+        """A command sent unlimited (a brake, a clipped axis): the limiter continues from it."""
+        if self._u is not None:
+            self._u, self._t = np.asarray(u, dtype=float).copy(), float(now_s)
+
+    def step(self, target: np.ndarray, now_s: float, release: bool) -> SlewStep:
+        """The command towards ``target`` at ``now_s`` (``target`` itself if not active)."""
+        target = np.asarray(target, dtype=float)
+        if self._u is None:
+            return SlewStep(target, False, False)
+        ts = self.max_step_s if self._t is None else min(max(0.0, now_s - self._t),
+                                                         self.max_step_s)
+        self._t = float(now_s)
+        d = target - self._u
+        lim = self.accel_m_s2 * ts
+        lim_yaw = self.yaw_accel_rad_s2 * ts
+        n = float(np.linalg.norm(d[:3]))
+        within = n <= lim + 1e-12 and abs(float(d[3])) <= lim_yaw + 1e-12   # one step away
+        if n > lim:
+            d[:3] *= lim / n
+        d[3] = float(np.clip(d[3], -lim_yaw, lim_yaw))
+        self._u = self._u + d
+        out = self._u.copy()
+        if release and not self._hold and within:
+            self._u = None
+            return SlewStep(out, False, True)
+        return SlewStep(out, True, False)

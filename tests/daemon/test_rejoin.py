@@ -168,7 +168,8 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     assert wait(lambda: d.counters().get("solve.accepted", 0) >= 1, 60.0), d.counters()
     assert wait(lambda: d.mode in (Mode.RUNNING, Mode.DEGRADED), 20.0), d.mode
     # until the limiter has caught up with the plan's command (it is off after that)
-    assert wait(lambda: d.counters().get("slew.caught_up", 0) >= 1, 30.0), d.counters()
+    assert wait(lambda: d.counters().get("slew.caught_up", 0) >= 1, 30.0), \
+        {n: c for n, c in d.counters().items() if n.startswith(("guard", "floor", "slew", "solve"))}
     rx = list(vehicles[3].setpoints)
     sps = np.array([setpoint_frd(s) for s in rx])
     t_rx = np.array([s.t for s in rx])
@@ -182,6 +183,8 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
                                    if n.startswith(("guard", "plan", "slew"))})
     assert np.abs(sps[:, :3]).max() > 0.05          # it does fly (not a trivial pass)
     assert d.counters().get("slew.limited_ticks", 0) > 0
+    print(f"floor.clipped_ticks {d.counters().get('floor.clipped_ticks', 0)}, "
+          f"slew.limited_ticks {d.counters().get('slew.limited_ticks', 0)}")
     print(f"fix after {t_fix:.1f} s: error {np.linalg.norm(err):.2f} m, nees {nees:.2f}, "
           f"sigma_max {fix.pos_sigma_max_m:.2f} m, {fix.n_ranges} ranges, {fix.n_modes} modes")
     assert d.counters().get("join.window_input_gaps", 0) == 0, d.counters()
