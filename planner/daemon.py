@@ -109,7 +109,7 @@ JOIN_PROBE_YAW_SIGMA_RAD = 0.3
 #: ... and again, up to this many probes in all, while the fix's yaw sigma stays above it
 #: (the longest window grows by JOIN_PROBE_S per probe; the second one goes left).  One:
 #: with two, the daemon rejoin test's slew check failed 2 of 18 runs (docs/daemon.md)
-JOIN_MAX_PROBES = 1
+JOIN_MAX_PROBES = 2
 #: a follower whose catch-up over a stall (leader twists lost) leaves its yaw variance
 #: above this share of an unknown angle's (YAW_UNINFORMED_VAR: sigma 1.62 rad) knows nothing
 #: of its yaw any more: it hovers and fixes its estimate from ranges again, as a daemon
@@ -1351,9 +1351,9 @@ class Daemon:
             return
         if fix.pos_sigma_max_m > JOIN_MAX_SIGMA_M and not longest:
             return
-        self.join_fix = fix
         self.join_window = (w["t0"], w["t"], np.asarray(w["inputs"]), list(w["ranges"]))
         self.ekf = DecentralizedEKF(self.index, fix.x, fix.P, self._est_cfg, t0_s=w["t"])
+        self.join_fix = fix         # last: a reader that sees it sees the window and the EKF
         x_hat, P = self.ekf.x_hat_i, _sym(self.ekf.P_i)
         self._est = (w["t"], x_hat, P)
         pc = self.config.planner

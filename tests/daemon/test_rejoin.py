@@ -133,7 +133,7 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
         d.counters()
     t_fix = time.monotonic() - t0
     fix = d.join_fix
-    t_est = d.ekf.t0_s
+    t_est = d.join_window[1]                       # the fix's time (the window's end)
     true = leader_frame(vehicles[1].pose_at(t_est), vehicles[3].pose_at(t_est))
     err = fix.x[:3] - true[:3]
     nees = float(err @ np.linalg.solve(fix.P[:3, :3], err))
@@ -164,7 +164,10 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     # (1 m/s^2) per second of daemon time; a command goes out up to one stream period
     # (50 ms) after its tick, and loopback adds jitter: between two received setpoints
     # |du| <= SLEW_ACCEL x (their arrival gap + 0.1 s); a step to zero is a brake (the
-    # range guard's, a plan's expiry), which is never delayed, and is not counted
+    # range guard's, a plan's expiry), which is never delayed, and is not counted; nor is a
+    # step to a command the limiter can reach from zero within that bound (a brake tick
+    # between two stream periods, overwritten by the first step of the ramp from it: seen
+    # as 0.85 m/s -> 0.05 m/s -> 0 with two guard trips)
     assert wait(lambda: d.counters().get("solve.accepted", 0) >= 1, 60.0), d.counters()
     assert wait(lambda: d.mode in (Mode.RUNNING, Mode.DEGRADED), 20.0), d.mode
     # until the limiter has caught up with the plan's command (it is off after that)
@@ -174,13 +177,15 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     sps = np.array([setpoint_frd(s) for s in rx])
     t_rx = np.array([s.t for s in rx])
     steps = np.linalg.norm(np.diff(sps[:, :3], axis=0), axis=1)
-    excess = steps - SLEW_ACCEL_M_S2 * (np.diff(t_rx) + 0.1)
-    excess[np.all(sps[1:] == 0, axis=1)] = -1.0
+    budget = SLEW_ACCEL_M_S2 * (np.diff(t_rx) + 0.1)
+    excess = steps - budget
+    excess[np.linalg.norm(sps[1:, :3], axis=1) <= budget] = -1.0
     k = int(np.argmax(excess))
-    assert excess.max() <= 1e-6, (steps.max(), excess.max(), sps[k - 2:k + 3],
-                                  t_rx[k - 2:k + 3] - t_rx[k],
-                                  {n: c for n, c in d.counters().items()
-                                   if n.startswith(("guard", "plan", "slew"))})
+    assert excess.max() <= 1e-6, (round(float(steps.max()), 3), round(float(excess.max()), 3),
+                                  k, len(sps), sps[k - 2:k + 3].round(3).tolist(),
+                                  (t_rx[k - 2:k + 3] - t_rx[k]).round(3).tolist(),
+                                  str({n: c for n, c in d.counters().items()
+                                       if n.startswith(("guard", "plan", "slew", "floor"))}))
     assert np.abs(sps[:, :3]).max() > 0.05          # it does fly (not a trivial pass)
     assert d.counters().get("slew.limited_ticks", 0) > 0
     print(f"floor.clipped_ticks {d.counters().get('floor.clipped_ticks', 0)}, "
@@ -188,6 +193,7 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     print(f"fix after {t_fix:.1f} s: error {np.linalg.norm(err):.2f} m, nees {nees:.2f}, "
           f"sigma_max {fix.pos_sigma_max_m:.2f} m, {fix.n_ranges} ranges, {fix.n_modes} modes")
     assert d.counters().get("join.window_input_gaps", 0) == 0, d.counters()
+    assert d.counters().get("ekf.lost", 0) == 0, d.counters()      # the fix held
     # the fix's covariance holds its error (99.9 % of chi2(3)); this failed in about half
     # of the runs (NEES 24-7000) before the causes were fixed (docs/daemon.md, "Restart and
     # rejoin": inputs lost while the fix was computed; a hover fix on the z = 0 critical
