@@ -44,6 +44,7 @@ from planner.peers.wire import (Health, Kind, LeaderTwist, Mode, Plan, State, St
 from planner.rejoin import YAW_UNINFORMED_VAR, WindowRange, fix_from_ranges
 from planner.ports import (AckedStep, Clock, PeerBusPort, RangeSourcePort, VehicleLinkPort,
                            VehicleTelemetry)
+from planner.consistency import InnovationMonitor
 from planner.safety import RangeGuard, RangeGuardMonitor, SlewLimiter
 from planner.spline import InputSpline, PlanSequence
 
@@ -107,8 +108,9 @@ JOIN_PROBE_S = 3.0
 #: over 2 s, position sigma 0.6 m) was 15.7 m off in an 8-vehicle soak
 JOIN_PROBE_YAW_SIGMA_RAD = 0.3
 #: ... and again, up to this many probes in all, while the fix's yaw sigma stays above it
-#: (the longest window grows by JOIN_PROBE_S per probe; the second one goes left).  One:
-#: with two, the daemon rejoin test's slew check failed 2 of 18 runs (docs/daemon.md)
+#: (the longest window grows by JOIN_PROBE_S per probe; the second one goes left).  Two:
+#: in the daemon rejoin test's leader-only geometry one probe left a yaw sigma of
+#: 0.35-1.7 rad, two leave 0.06-0.08 rad (docs/daemon.md)
 JOIN_MAX_PROBES = 2
 #: a follower whose catch-up over a stall (leader twists lost) leaves its yaw variance
 #: above this share of an unknown angle's (YAW_UNINFORMED_VAR: sigma 1.62 rad) knows nothing
@@ -423,6 +425,8 @@ class Daemon:
         # joining a flight in progress: "undecided" until the first ticks say (followers)
         self._join_state = "normal" if self.is_leader else "undecided"
         self._lost_request: str | None = None     # set by the EKF: re-join (the loop acts)
+        self._consistency = InnovationMonitor()   # range innovations vs the covariance
+        self._nis_median = math.nan
         self._t_first: float | None = None
         self._join_evidence: str | None = None
         self._nbr_planning_since: dict[int, float] = {}   # neighbour -> its first plan (est.)
@@ -854,6 +858,8 @@ class Daemon:
         own["cpu.loop_ms"] = int(1e3 * self.loop_cpu_s)
         own["cpu.solver_ms"] = int(1e3 * self.worker.cpu_s)
         own["cpu.ekf_ms"] = int(1e3 * self.ekf_cpu_s)
+        if math.isfinite(self._nis_median):   # the divergence monitor's window (x 1000)
+            own["ekf.nis_median_milli"] = int(round(1e3 * min(self._nis_median, 1e6)))
         return {**bus, **own}
 
     def _on_plan_received(self, msg) -> None:
@@ -1353,6 +1359,7 @@ class Daemon:
             return
         self.join_window = (w["t0"], w["t"], np.asarray(w["inputs"]), list(w["ranges"]))
         self.ekf = DecentralizedEKF(self.index, fix.x, fix.P, self._est_cfg, t0_s=w["t"])
+        self._consistency.reset()   # a new estimate: its own innovations
         self.join_fix = fix         # last: a reader that sees it sees the window and the EKF
         x_hat, P = self.ekf.x_hat_i, _sym(self.ekf.P_i)
         self._est = (w["t"], x_hat, P)
@@ -1407,6 +1414,17 @@ class Daemon:
             self._counters[f"ekf.{s.value}"] += 1
         if result.n_accepted:
             self._last_range_ok_s = now
+        verdict = self._consistency.add(ekf.t_s, result.mahalanobis2)
+        self._nis_median = verdict.median
+        if verdict.alarm and self._lost_request is None:
+            # the ranges disagree with an estimate that believes itself precise (gated,
+            # they would never correct it): lost, re-joined from ranges (planner.consistency)
+            self._counters["ekf.inconsistent"] += 1
+            self._lost_request = (
+                f"range innovations inconsistent with the covariance: median nu^2/S "
+                f"{verdict.median:.1f} over {verdict.count} ranges in "
+                f"{self._consistency.config.window_s:g} s (limit "
+                f"{self._consistency.config.median_limit:.2f})")
 
     def _record_states(self, now: float) -> None:
         """Keep the last few states of each neighbour, so that a range update uses the
@@ -1802,8 +1820,12 @@ class Daemon:
             return
         zero = np.zeros(4)
         if self._control_lost:
-            self._mode = Mode.HOLDING   # the autopilot holds the vehicle, not our plan
-            self._send(zero, now)
+            # the autopilot holds the vehicle, not our plan: zero on the wire (not a ramp
+            # down from the last measured twist, which a CI run put on the wire before
+            # OFFBOARD was regained); the limiter follows it, so the plan is ramped up
+            # from the hover once OFFBOARD is back
+            self._mode = Mode.HOLDING
+            self._send(zero, now, slew=False)
             return
         if self._join_state == "joining":
             self._mode = Mode.INIT      # starting: no estimate yet (docs/daemon.md)

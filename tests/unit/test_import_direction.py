@@ -8,7 +8,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 PURE = ("model", "spline", "gramian", "metrics", "estimation", "optimize", "backend", "safety",
-        "rejoin")
+        "rejoin", "consistency")
 ALLOWED_PURE = {"numpy", "scipy", "casadi", "planner", "__future__", "dataclasses", "enum",
                 "typing", "math", "logging", "time", "functools", "collections"}
 
