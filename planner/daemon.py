@@ -66,6 +66,12 @@ RANGE_BUFFER_MAX = 1000
 #: lockstep: wall time the first tick, at step 0, waits for every configured peer's
 #: liveliness token (the swarm's start; docs/sitl.md)
 LOCKSTEP_START_WAIT_S = 10.0
+#: lockstep: and then this long more (wall) before its step-0 acknowledgement goes out.
+#: A peer's token and its subscriptions reach this session over the same new direct link,
+#: in an order Zenoh does not promise: an acknowledgement published on the token alone can
+#: miss a peer whose subscription is a moment behind (a seeded run differed from its twin
+#: because daemon 3 had missed both peers' step-0 acks: ``lockstep.fence_newer`` 2)
+LOCKSTEP_START_SETTLE_S = 0.5
 #: range guard: while it brakes, a plan whose velocity is within this angle of the line of
 #: sight away from every neighbour that tripped it flies (Daemon._separating)
 SEPARATING_CONE_DEG = 60.0
@@ -677,6 +683,9 @@ class Daemon:
                                         sorted(set(peers) - alive_now()), LOCKSTEP_START_WAIT_S)
                             break
                         self._peer_cond.wait(min(left, 0.02))
+                    settle_end = time.monotonic() + LOCKSTEP_START_SETTLE_S
+                    while not stop.is_set() and time.monotonic() < settle_end:
+                        self._peer_cond.wait(0.02)        # releases the lock: messages go on
                 self._present_at_start = alive_now()
                 self._first_step = step
             if step == 0:
