@@ -1219,6 +1219,12 @@ class Daemon:
             self.link.start_stream()           # zero velocity: what the autopilot holds
             self._counters["stream.restarted"] += 1
 
+    def _following_setpoints(self) -> bool:
+        """Does the vehicle fly this daemon's setpoints?  Not once the daemon has stopped
+        its stream (latched HOLDING) nor while the autopilot is out of external control
+        after having been in it (its failsafe): then the autopilot holds it."""
+        return not (self._stream_stopped_by_us or self._control_lost)
+
     # -- joining a flight in progress
     def _join_decide(self, now: float, tel: VehicleTelemetry) -> None:
         """Is this follower joining a flight in progress (docs/daemon.md, "Restart and
@@ -1346,8 +1352,14 @@ class Daemon:
                 self._join_win = None
                 self._join_probe_t0 = None
             return
-        if probes < JOIN_MAX_PROBES and (probes == 0 or not longest) and (
-                not fix.yaw_observed or fix.P[3, 3] > JOIN_PROBE_YAW_SIGMA_RAD ** 2):
+        yaw_weak = not fix.yaw_observed or fix.P[3, 3] > JOIN_PROBE_YAW_SIGMA_RAD ** 2
+        if yaw_weak and not self._following_setpoints():
+            # the autopilot holds the vehicle (its failsafe, or our stream stopped): a probe
+            # would not be flown, and a fix from a window "with a probe" took a hover for
+            # motion (an 8-vehicle soak: yaw sigma 1.81 rad after two such probes).  The fix
+            # is taken as the ranges give it, with its honest yaw covariance
+            self._counters["join.probe_skipped_no_control"] += 1
+        elif probes < JOIN_MAX_PROBES and (probes == 0 or not longest) and yaw_weak:
             # the ranges are usable, the yaw is not (well) observed: a probe, then a fix
             # from the whole window (the position sigma is not waited for: with everyone
             # near one height it stays above JOIN_MAX_SIGMA_M, the mirror pair).  Another

@@ -19,8 +19,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from flight import protocol
+from flight.protocol import Autopilot
 from planner.daemon import (JOIN_MAX_PROBES, JOIN_MAX_SIGMA_M, JOIN_MAX_WINDOW_S, JOIN_PROBE_S,
-                            JOIN_PROBE_SPEED_M_S, SLEW_ACCEL_M_S2)
+                            JOIN_PROBE_SPEED_M_S, JOIN_PROBE_YAW_SIGMA_RAD, SLEW_ACCEL_M_S2)
 from planner.peers import LeaderTwist, Mode, Plan, State
 from tests.daemon.helpers import ScriptedRadio, TrackingVehicle, leader_frame
 from tests.daemon.test_failure_paths import config, setpoint_frd, wait
@@ -33,6 +35,8 @@ POSES = {1: (0.0, 0.0, 0.0, 0.0), 2: (-2.5, 3.5, 0.5, 0.5), 3: (3.5, -1.0, -0.8,
 # z = -0.8 from its mirror image z = +0.8 until its own probe climbs
 LEADER_TWIST = (0.3, 0.0, 0.0, 0.15)
 P2 = np.diag([0.01, 0.01, 0.02, 0.005])  # follower 2's (converged) broadcast covariance
+OFFBOARD = protocol.custom_mode_of(Autopilot.PX4, "OFFBOARD")
+HOLD = protocol.custom_mode_of(Autopilot.PX4, "HOLD")
 
 
 class ScriptedNeighbours:
@@ -205,6 +209,51 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     if nees >= chi2.ppf(0.999, 3):
         pytest.xfail(f"rejoin fix over-confident: NEES {nees:.1f}, error {err}, "
                      f"sigma_max {fix.pos_sigma_max_m:.2f} m, {fix.n_modes} modes")
+
+
+def test_a_rejoin_while_the_autopilot_holds_the_vehicle_flies_no_probe(rig):
+    """Session 8's soak: two vehicles whose streams had stopped (latched HOLDING) lost their
+    estimates, re-joined, and "flew" probes the autopilot did not follow; their fixes came
+    back from a hover window taken for a probe, yaw sigma 1.81 rad.  Here the autopilot
+    leaves OFFBOARD for HOLD (its failsafe) while the daemon joins: no probe is started, no
+    non-zero setpoint goes out, and the fix keeps the yaw as unknown as the ranges leave it."""
+    cfg = config(swarm={"vehicle_ids": [1, 2, 3]},
+                 vehicles={"2": {"x0": [-2.5, 3.5, 0.5, 0.5]}, "3": {"x0": [0.0, 4.5, 0.0, -1.0]}},
+                 safety={"plan_max_age_s": 8.0})
+    vehicles = {i: rig.vehicle(TrackingVehicle(i, POSES[i])) for i in (1, 2, 3)}
+    with vehicles[1]._plock:
+        vehicles[1]._twist_flu = np.array(LEADER_TWIST)
+    vehicles[3].armed = True
+    vehicles[3].custom_mode = OFFBOARD
+    nbrs = ScriptedNeighbours(rig.bus("rejoinhold", 1, leader_id=1),
+                              rig.bus("rejoinhold", 2, leader_id=1), vehicles).start()
+    rig.stack.callback(nbrs.stop)
+    radio = ScriptedRadio(rig.bus("rejoinhold"), vehicles, seed=11).start()
+    rig.stack.callback(radio.stop)
+    time.sleep(1.5)
+    d = rig.daemon(3, cfg, vehicles[3], "rejoinhold")
+    assert wait(lambda: d.counters().get("join.started", 0) == 1
+                and d.link.telemetry().mode == "OFFBOARD", 10.0), d.counters()
+    time.sleep(0.2)                               # a few ticks see it in OFFBOARD
+    vehicles[3].custom_mode = HOLD                # the autopilot takes the vehicle
+    assert wait(lambda: d.counters().get("vehicle.control_lost", 0) == 1, 5.0), d.counters()
+    assert d.join_fix is None                     # before the first fix attempt (2 s)
+    assert wait(lambda: d.join_fix is not None, JOIN_MAX_WINDOW_S + 10.0), d.counters()
+    c = d.counters()
+    assert c.get("join.probes", 0) == 0, c
+    assert c.get("join.probe_skipped_no_control", 0) >= 1, c
+    assert c.get("join.probe_ticks", 0) == 0, c
+    sps = np.array([setpoint_frd(s) for s in vehicles[3].setpoints])
+    assert len(sps) > 20 and np.all(sps == 0), np.abs(sps).max()
+    # a hover: the yaw is not observed, and the fix says so (it must not claim the
+    # precision a probe would have given: JOIN_PROBE_YAW_SIGMA_RAD is what one is flown for)
+    fix = d.join_fix
+    assert math.sqrt(fix.P[3, 3]) > JOIN_PROBE_YAW_SIGMA_RAD, fix.P[3, 3]
+    t_est = d.join_window[1]
+    true = leader_frame(vehicles[1].pose_at(t_est), vehicles[3].pose_at(t_est))
+    err = fix.x[:3] - true[:3]
+    print(f"hold join: error {np.linalg.norm(err):.2f} m, sigma_max {fix.pos_sigma_max_m:.2f} m, "
+          f"yaw sigma {math.sqrt(fix.P[3, 3]):.2f} rad")
 
 
 def test_a_daemon_started_with_its_swarm_does_not_take_the_start_for_a_flight_in_progress(rig):
