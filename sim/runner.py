@@ -681,6 +681,7 @@ class SitlRun:
         toml = self.out / "swarm.toml"
         toml.write_text(_swarm_toml(cfg, x0))
         epoch0 = time.time()
+        completed = False
         try:
             self._start(q0, epoch0, toml)
             self._takeoff()
@@ -688,8 +689,16 @@ class SitlRun:
             self._mission()
             self._stop_daemons()
             self._land()
+            completed = True
         finally:
             self._shutdown()
+            if not completed:
+                # Ctrl-C or an error: what was recorded is kept (a long soak stopped at
+                # its 56th simulated second wrote nothing to analyse)
+                try:
+                    self._write_recording(partial=True)
+                except Exception:  # noqa: BLE001 - the run's own exception matters more
+                    log.exception("writing the partial recording")
         wall = time.monotonic() - wall0
         return self._results(wall)
 
@@ -1315,21 +1324,7 @@ class SitlRun:
         files.append(str(out / "lambda_max_P.png"))
         fig.savefig(files[-1], dpi=110)
         plt.close(fig)
-        rec = out / "recording.npz"
-        with self._lock:
-            st = sorted(self.states, key=lambda s: (s[0], s[1]))
-            plans = sorted(self.plans, key=lambda p: (p["t_start_s"], p["vehicle_id"], p["seq"]))
-        sp = {f"setpoints_{t.vehicle_id}": np.array(t.setpoints).reshape(-1, 5) for t in self.taps}
-        sp.update({f"setpoints_at_stop_{t.vehicle_id}": np.array(t.setpoints_at_stop).reshape(-1, 5)
-                   for t in self.taps})
-        np.savez_compressed(
-            rec, truth_t=tt, truth_poses=tq, t_handover=th,
-            state_t=np.array([s[0] for s in st]), state_vehicle=np.array([s[1] for s in st]),
-            state_x_hat=np.array([s[3] for s in st]).reshape(-1, 4),
-            state_P=np.array([s[4] for s in st]).reshape(-1, 4, 4), **sp)
-        files.append(str(rec))
-        (out / "plans.json").write_text(json.dumps(plans))
-        files.append(str(out / "plans.json"))
+        files += self._write_recording()
         if record.get("faults") is not None:
             (out / "faults.json").write_text(json.dumps(_jsonable(record["faults"]), indent=1))
             files.append(str(out / "faults.json"))
@@ -1337,6 +1332,30 @@ class SitlRun:
         files += [str(out / "records.json"), str(out / "statuses.jsonl")]
         files += [str(t.tlog.path) for t in self.taps]
         return files
+
+
+    def _write_recording(self, partial: bool = False) -> list[str]:
+        """recording.npz (truth, States, setpoints) and plans.json, from what the run has
+        recorded so far; ``partial`` (an interrupted or failed run) marks the file with
+        ``complete`` False and leaves ``t_handover`` NaN if the hand-over never came."""
+        out = self.out
+        with self._lock:
+            st = sorted(self.states, key=lambda s: (s[0], s[1]))
+            plans = sorted(self.plans, key=lambda p: (p["t_start_s"], p["vehicle_id"], p["seq"]))
+            tt = np.array(self.truth_t, dtype=float)
+            tq = np.stack(self.truth_q) if self.truth_q else np.zeros((0, self.cfg.n_robots, 4))
+        th = float("nan") if self.t_handover is None else float(self.t_handover)
+        sp = {f"setpoints_{t.vehicle_id}": np.array(t.setpoints).reshape(-1, 5) for t in self.taps}
+        sp.update({f"setpoints_at_stop_{t.vehicle_id}": np.array(t.setpoints_at_stop).reshape(-1, 5)
+                   for t in self.taps})
+        rec = out / "recording.npz"
+        np.savez_compressed(
+            rec, truth_t=tt, truth_poses=tq, t_handover=th, complete=not partial,
+            state_t=np.array([s[0] for s in st]), state_vehicle=np.array([s[1] for s in st]),
+            state_x_hat=np.array([s[3] for s in st]).reshape(-1, 4),
+            state_P=np.array([s[4] for s in st]).reshape(-1, 4, 4), **sp)
+        (out / "plans.json").write_text(json.dumps(plans))
+        return [str(rec), str(out / "plans.json")]
 
 
 def _kill_group(proc: subprocess.Popen) -> None:
@@ -1455,7 +1474,8 @@ def _main(args) -> int:
         sys.stderr.write(f"\ncg-sim run: error: {exc}\n")
         return 1
     except KeyboardInterrupt:
-        sys.stderr.write("\ncg-sim run: interrupted; every daemon stopped\n")
+        sys.stderr.write(f"\ncg-sim run: interrupted; every daemon stopped; what was recorded "
+                         f"is in {Path(cfg.out_dir) / 'recording.npz'} (complete False)\n")
         return 130
     sys.stderr.write("\n")
     print(res.table)

@@ -299,7 +299,8 @@ def _main(args) -> int:
         return 1
     except KeyboardInterrupt:
         sys.stderr.write("\ncg-sim soak: interrupted; every daemon stopped; what was sampled "
-                         "is in resources.json\n")
+                         "is in resources.json, what was recorded in recording.npz (complete "
+                         "False)\n")
         _print_summary(json.loads((Path(cfg.out_dir) / "resources.json").read_text()))
         return 130
     sys.stderr.write("\n")

@@ -128,6 +128,7 @@ def test_the_run_records_lose_nothing_that_was_received(seeded_run):
     vehicle, and recording.npz and the .tlog hold each one."""
     run, res, out, _ = seeded_run
     recording = np.load(out / "recording.npz")
+    assert bool(recording["complete"])    # a run that flew its mission and landed
     plans = json.loads((out / "plans.json").read_text())
     daemons = [json.loads(p.read_text())["counters"] for p in sorted(out.glob("daemon*.json"))]
     assert len(daemons) == 3
@@ -318,3 +319,9 @@ def test_ctrl_c_stops_every_daemon_and_exits_130(tmp_path):
     assert p.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err
     assert _pids_alive(daemons) == [] and _run_processes(swarm) == []
+    # what was recorded up to the interrupt is kept, marked incomplete: 3 s into take-off
+    # at least some 10 ms truth samples of all three vehicles
+    with np.load(tmp_path / "recording.npz") as rec:
+        assert not bool(rec["complete"])
+        assert rec["truth_t"].size > 10 and rec["truth_poses"].shape[1:] == (3, 4)
+        assert np.all(np.diff(rec["truth_t"]) > 0)
