@@ -393,6 +393,9 @@ class Daemon:
         self._twist_inbox: collections.deque = collections.deque(maxlen=_INPUT_HIST_LEN)
         self._twist_lock = threading.Lock()
         self._own_blind_s = 0.0          # EKF time since the last step with a measured own twist
+        self._held_twist: tuple[float, np.ndarray] | None = None   # (sample time, twist) held
+        self._held_var_age_s2 = 0.0      # the held twist's age^2 its process noise has covered
+        self._held_var_t_s = math.nan    # ... that held twist's sample time
         self._own_ref: np.ndarray | None = None   # the last measured own twist before it
         self._last_twist_t = -math.inf
         self._state_hist: dict[int, collections.deque] = {}
@@ -1045,6 +1048,17 @@ class Daemon:
             self._twist_inbox.append(msg)
 
     @staticmethod
+    def _sample_time_at(hist, t_s: float) -> float:
+        """The time of the sample :meth:`_input_at` takes for ``t_s`` (age unbounded)."""
+        best = None
+        for t, _ in list(hist):
+            if t <= t_s + 1e-9 or best is None:
+                best = t
+            if t > t_s + 1e-9:
+                break
+        return t_s if best is None else float(best)
+
+    @staticmethod
     def _input_at(hist, t_s: float, max_age_s: float) -> np.ndarray | None:
         """The sample in force at ``t_s`` (the latest one not after it; else the earliest
         one), if it is within ``max_age_s`` of ``t_s``."""
@@ -1061,7 +1075,39 @@ class Daemon:
             return None
         return best[1]
 
+    def _held_twist_q(self, t_end_s: float, ts: float, x_hat: np.ndarray,
+                      yaw_var: float) -> np.ndarray | None:
+        """Extra process noise of an EKF step ending at ``t_end_s`` whose leader twist is
+        a held one (:meth:`_twist_for`: ``twist.held``, the newest sample older than
+        ``twist_max_age_s``): what the leader did since that sample is an unknown constant
+        about it, sigma |ref| / 2 + BLIND_SIGMA_FLOOR per component (as for the own
+        input, :meth:`_blind_q`), turning the frame about the leader (times the distance).
+        The variance grows as (sigma a)^2 with ``a`` the held sample's age at the step's
+        end, from its time on.  Without it a 0.5 s forward clock jump, stepped through with
+        the last twist held while the leader turned at 0.65 rad/s, left two followers of
+        an 8-vehicle soak 3-5 m off with a small covariance: their ranges were gated
+        for good (docs/daemon.md).  None when the twist in force is not a held one."""
+        held = self._held_twist
+        if held is None:
+            self._held_var_t_s, self._held_var_age_s2 = math.nan, 0.0
+            return None
+        t_twist, ref = held
+        if t_twist != self._held_var_t_s:          # another held sample: its own stretch
+            self._held_var_t_s, self._held_var_age_s2 = t_twist, 0.0
+        age = max(t_end_s - t_twist, 0.0)
+        inc = age * age - self._held_var_age_s2
+        self._held_var_age_s2 = age * age
+        if inc <= 0.0:
+            return None
+        s = self._unknown_input_sigma(ref)
+        dist_xy = float(np.hypot(x_hat[0], x_hat[1]))
+        s_xy = s[:2].max() + s[3] * dist_xy
+        q = np.array([s_xy, s_xy, s[2], s[3]]) ** 2 * inc
+        q[3] = min(q[3], max(YAW_UNINFORMED_VAR - float(yaw_var), 0.0))
+        return np.diag(q)
+
     def _twist_for(self, t_s: float, est) -> np.ndarray:
+        self._held_twist = None
         u = self._input_at(self._twist_hist, t_s, est.twist_max_age_s)
         if u is None:
             # late (a loaded machine, a lost message): the last twist, held while the leader
@@ -1070,6 +1116,7 @@ class Daemon:
             u = self._input_at(self._twist_hist, t_s, self.config.safety.neighbour_timeout_s)
             if u is not None:
                 self._counters["twist.held"] += 1
+                self._held_twist = (self._sample_time_at(self._twist_hist, t_s), u)
                 return u
             self._counters["twist.stale"] += 1
             return np.zeros(4)
@@ -1170,7 +1217,12 @@ class Daemon:
                 self._counters["ekf.own_input_missing_steps"] += 1
             else:
                 self._own_blind_s = 0.0
-            if not ekf.predict(u_i, self._twist_for(mid, est), q_extra=q_extra):
+            u_lead = self._twist_for(mid, est)
+            q_held = self._held_twist_q(ekf.t_s + ts, ts, ekf.x_hat_i, ekf.P_i[3, 3])
+            if q_held is not None:
+                self._counters["ekf.held_twist_steps"] += 1
+                q_extra = q_held if q_extra is None else q_extra + q_held
+            if not ekf.predict(u_i, u_lead, q_extra=q_extra):
                 self._counters["ekf.predict_failed"] += 1
                 return
             self._update_ranges(ekf, now)
