@@ -1095,16 +1095,34 @@ class Daemon:
         if t_twist != self._held_var_t_s:          # another held sample: its own stretch
             self._held_var_t_s, self._held_var_age_s2 = t_twist, 0.0
         age = max(t_end_s - t_twist, 0.0)
-        inc = age * age - self._held_var_age_s2
-        self._held_var_age_s2 = age * age
-        if inc <= 0.0:
+        covered = math.sqrt(self._held_var_age_s2)
+        self._held_var_age_s2 = max(self._held_var_age_s2, age * age)
+        if age <= covered:
             return None
-        s = self._unknown_input_sigma(ref)
-        dist_xy = float(np.hypot(x_hat[0], x_hat[1]))
-        s_xy = s[:2].max() + s[3] * dist_xy
-        q = np.array([s_xy, s_xy, s[2], s[3]]) ** 2 * inc
-        q[3] = min(q[3], max(YAW_UNINFORMED_VAR - float(yaw_var), 0.0))
-        return np.diag(q)
+        return self.held_twist_q(covered, age, ref, x_hat, yaw_var)
+
+    @staticmethod
+    def held_twist_q(age_from_s: float, age_to_s: float, lead_ref, x_hat,
+                     yaw_var: float = 0.0) -> np.ndarray:
+        """Process noise (4 x 4, leader frame) of a follower's prediction from
+        ``age_from_s`` to ``age_to_s`` after a held leader twist ``lead_ref`` was sampled.
+        The leader's true twist is an unknown constant about it, sigma |ref| / 2 +
+        BLIND_SIGMA_FLOOR per component.  To first order (eq. 2) its error du moves the
+        follower's leader-frame state by ``B du a`` at age ``a``, with B = d(rate)/d(u_1):
+        -I on the position for the linear part; (y, -x, 0, -1) for the yaw rate (the frame
+        turns about the leader, position and yaw together: a diagonal bound of that rank-1
+        term missed the 99.9 % point of chi2(4) in 1 of 200 draws).  So the covariance
+        grows as ``B S B^T a^2``; this returns its increment over [age_from, age_to].  The
+        yaw-rate term is scaled down so that the yaw's variance does not grow past an
+        angle's uniform (``YAW_UNINFORMED_VAR``, given the current ``yaw_var``)."""
+        s = Daemon._unknown_input_sigma(lead_ref)
+        inc = age_to_s ** 2 - age_from_s ** 2
+        q = np.zeros((4, 4))
+        q[:3, :3] = np.diag(s[:3] ** 2 * inc)
+        b_w = np.array([float(x_hat[1]), -float(x_hat[0]), 0.0, -1.0])
+        var_w = s[3] ** 2 * inc
+        var_w = min(var_w, max(YAW_UNINFORMED_VAR - float(yaw_var), 0.0))
+        return q + var_w * np.outer(b_w, b_w)
 
     def _twist_for(self, t_s: float, est) -> np.ndarray:
         self._held_twist = None
