@@ -53,7 +53,7 @@ from scipy.optimize import minimize
 
 from planner.gramian import constructability_gramian, inverse_noise_pairs, prior_info_z
 from planner.model import KAPPA, rot_z, wrap_angle
-from planner.optimize import (CentralPlanner, LocalPlanner, NeighbourInfo, Objective,
+from planner.optimize import (_EVAL_KINDS, CentralPlanner, LocalPlanner, NeighbourInfo, Objective,
                               PlannerConfig, Role, _build_local, predict_poses, spanning_tree)
 from planner.spline import InputSpline
 
@@ -323,6 +323,25 @@ def _status_counts(results) -> dict:
     return counts
 
 
+def _time_split(res: list) -> dict:
+    """Medians over the solves of where IPOPT's time went: each CasADi function's share of
+    the solve (``PlanResult.eval_wall_s``), IPOPT's own share (the rest: KKT
+    factorizations, line search) and the share of iterations with a regularized KKT."""
+    res = [r for r in res if r.solve_time_s > 0 and r.iterations > 0]
+    if not res:
+        return {}
+    out = {f"{k}_share": float(np.median([r.eval_wall_s.get(k, 0.0) / r.solve_time_s
+                                          for r in res])) for k in _EVAL_KINDS}
+    out["ipopt_own_share"] = float(np.median(
+        [1.0 - sum(r.eval_wall_s.values()) / r.solve_time_s for r in res]))
+    out["per_iteration_ms"] = float(np.median([1e3 * r.solve_time_s / r.iterations for r in res]))
+    out["hess_l_per_iteration_ms"] = float(np.median(
+        [1e3 * r.eval_wall_s.get("hess_l", 0.0) / r.iterations for r in res]))
+    out["regularized_iterations_share"] = float(np.median(
+        [r.regularized_iterations / r.iterations for r in res]))
+    return out
+
+
 def _solve_summary(records: list) -> dict:
     """records: (PlanResult, wall, cpu)."""
     res = [r for r, _, _ in records]
@@ -332,6 +351,7 @@ def _solve_summary(records: list) -> dict:
             "iterations_median": float(np.median([r.iterations for r in res])) if res else float("nan"),
             "iterations_max": int(max([r.iterations for r in res], default=0)),
             "status": _status_counts(res),
+            "time_split": _time_split(res),
             "objective_gain_median": float(np.median([r.objective / r.objective_initial
                                                       for r in ok])) if ok else float("nan")}
 
@@ -635,6 +655,26 @@ def markdown(report: dict) -> str:
                             f" (metric of the plans taken / uncapped, median "
                             f"{r['default_cap_cold']['metric_vs_uncapped_median']:.2f})"
                             for r in report["local"] if "default_cap_cold" in r) + ".", ""]
+    split_rows = [(f"{r['neighbours']} nbrs, {label}", r[key])
+                  for r in report.get("local", [])
+                  for key, label in (("cold_random", "cold, random guess"), ("warm", "warm re-solve"))]
+    if "central" in report:
+        split_rows += [("centralized, cold, random guess", report["central"]["cold_random"]),
+                       ("centralized, warm re-solve", report["central"]["warm"])]
+    split_rows = [(label, s["time_split"]) for label, s in split_rows if s.get("time_split")]
+    if split_rows:
+        out += ["## Where a solve's time goes (medians over the solves; shares of IPOPT's wall time)",
+                "", "| case | per iteration ms | Hessian | constraint Jacobian | constraints | "
+                "objective + gradient | IPOPT's own (KKT factorizations, line search) | "
+                "Hessian per iteration ms | iterations with a regularized KKT |",
+                "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+        for label, t in split_rows:
+            out.append(f"| {label} | {t['per_iteration_ms']:.2f} | {100 * t['hess_l_share']:.0f}% | "
+                       f"{100 * t['jac_g_share']:.0f}% | {100 * t['g_share']:.0f}% | "
+                       f"{100 * (t['f_share'] + t['grad_f_share']):.0f}% | "
+                       f"{100 * t['ipopt_own_share']:.0f}% | {t['hess_l_per_iteration_ms']:.2f} | "
+                       f"{100 * t['regularized_iterations_share']:.0f}% |")
+        out.append("")
     if "central" in report:
         c = report["central"]
         out += [f"## Centralized lambda_min, {c['robots']} robots (CentralPlanner.solve wall time)",

@@ -272,6 +272,23 @@ class PlanResult:
     solve_time_s: float
     kept_previous: bool
     message: str = ""
+    #: wall seconds IPOPT spent in each CasADi function (``f``, ``grad_f``, ``g``,
+    #: ``jac_g``, ``hess_l``: objective, its gradient, constraints, their Jacobian, the
+    #: Lagrangian's Hessian); the rest of ``solve_time_s`` is IPOPT's own (the KKT
+    #: factorizations, line search)
+    eval_wall_s: dict = field(default_factory=dict)
+    #: iterations whose KKT matrix IPOPT had to regularize (its inertia correction: a
+    #: non-convex step, solved again with a shifted Hessian)
+    regularized_iterations: int = 0
+
+
+_EVAL_KINDS = ("f", "grad_f", "g", "jac_g", "hess_l")
+
+
+def _eval_breakdown(stats: dict) -> tuple[dict, int]:
+    evals = {k: float(stats.get(f"t_wall_nlp_{k}", 0.0)) for k in _EVAL_KINDS}
+    reg = (stats.get("iterations") or {}).get("regularization_size") or []
+    return evals, int(sum(1 for r in reg if r > 0))
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -795,11 +812,13 @@ class _Solver:
                                  .reshape(KAPPA, cfg.n_ctrl).copy(), cfg.degree)
                      for r in range(n_robots_in_x)]
             return PlanResult(status, plans[0], metric, metric0, int(stats.get("iter_count", 0)),
-                              elapsed, False, stats.get("return_status", "")), plans
+                              elapsed, False, stats.get("return_status", ""),
+                              *_eval_breakdown(stats)), plans
         log.warning("solve %s (%s); keeping the previous plan", status.value,
                     stats.get("return_status"))
         return PlanResult(status, previous, float("nan"), metric0, int(stats.get("iter_count", 0)),
-                          elapsed, True, stats.get("return_status", "")), []
+                          elapsed, True, stats.get("return_status", ""),
+                          *_eval_breakdown(stats)), []
 
     @staticmethod
     def _usable_iterate(built: _Built, c: np.ndarray, c0: np.ndarray, p: np.ndarray,

@@ -66,6 +66,12 @@ def test_local_same_improves_objective_and_shrinks_predicted_uncertainty(seed):
     res = planner.solve(0.0, TF, q[1], priors[1], nbrs, initial=plans[1], warm=False)
     assert res.status.converged, res.message
     assert res.objective > res.objective_initial
+    # where IPOPT's time went (cg-planner bench's split): every function was timed, the
+    # exact Hessian evaluated in every iteration, all inside the solve's wall time
+    ev = res.eval_wall_s
+    assert set(ev) == {"f", "grad_f", "g", "jac_g", "hess_l"} and min(ev.values()) >= 0
+    assert ev["hess_l"] > 0 and sum(ev.values()) <= res.solve_time_s
+    assert 0 <= res.regularized_iterations <= res.iterations
     before, _, _ = numpy_block_and_min_distance(q, plans[1], nbrs, 1)
     after, dmin, u = numpy_block_and_min_distance(q, res.plan, nbrs, 1, fine=10)
     # predicted P(tf) block: the inverse of robot 1's optimized block
