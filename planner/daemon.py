@@ -394,7 +394,7 @@ class Daemon:
         self._twist_lock = threading.Lock()
         self._own_blind_s = 0.0          # EKF time since the last step with a measured own twist
         self._held_twist: tuple[float, np.ndarray] | None = None   # (sample time, twist) held
-        self._held_var_age_s2 = 0.0      # the held twist's age^2 its process noise has covered
+        self._held_var_age_s = 0.0       # the held twist's age its process noise has covered
         self._held_var_t_s = math.nan    # ... that held twist's sample time
         self._own_ref: np.ndarray | None = None   # the last measured own twist before it
         self._last_twist_t = -math.inf
@@ -1075,7 +1075,7 @@ class Daemon:
             return None
         return best[1]
 
-    def _held_twist_q(self, t_end_s: float, ts: float, x_hat: np.ndarray,
+    def _held_twist_q(self, t_end_s: float, x_hat: np.ndarray,
                       yaw_var: float) -> np.ndarray | None:
         """Extra process noise of an EKF step ending at ``t_end_s`` whose leader twist is
         a held one (:meth:`_twist_for`: ``twist.held``, the newest sample older than
@@ -1089,16 +1089,15 @@ class Daemon:
         for good (docs/daemon.md).  None when the twist in force is not a held one."""
         held = self._held_twist
         if held is None:
-            self._held_var_t_s, self._held_var_age_s2 = math.nan, 0.0
+            self._held_var_t_s, self._held_var_age_s = math.nan, 0.0
             return None
         t_twist, ref = held
         if t_twist != self._held_var_t_s:          # another held sample: its own stretch
-            self._held_var_t_s, self._held_var_age_s2 = t_twist, 0.0
-        age = max(t_end_s - t_twist, 0.0)
-        covered = math.sqrt(self._held_var_age_s2)
-        self._held_var_age_s2 = max(self._held_var_age_s2, age * age)
+            self._held_var_t_s, self._held_var_age_s = t_twist, 0.0
+        age, covered = max(t_end_s - t_twist, 0.0), self._held_var_age_s
         if age <= covered:
             return None
+        self._held_var_age_s = age
         return self.held_twist_q(covered, age, ref, x_hat, yaw_var)
 
     @staticmethod
@@ -1236,7 +1235,7 @@ class Daemon:
             else:
                 self._own_blind_s = 0.0
             u_lead = self._twist_for(mid, est)
-            q_held = self._held_twist_q(ekf.t_s + ts, ts, ekf.x_hat_i, ekf.P_i[3, 3])
+            q_held = self._held_twist_q(ekf.t_s + ts, ekf.x_hat_i, ekf.P_i[3, 3])
             if q_held is not None:
                 self._counters["ekf.held_twist_steps"] += 1
                 q_extra = q_held if q_extra is None else q_extra + q_held
