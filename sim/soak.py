@@ -225,6 +225,10 @@ def register(subparsers) -> None:
     p.add_argument("--replan-period", type=positive_float, default=RunConfig.replan_period_s,
                    help="T_r: seconds between replans (default %(default)s; the paper's "
                         "experiments in docs/results.md replan every 3 s)")
+    p.add_argument("--plan-max-age", type=positive_float, default=RunConfig.plan_max_age_s,
+                   help="safety.plan_max_age_s of every daemon: a plan older than this is "
+                        "not flown (default %(default)s s; keep it above 2 T_r, so that one "
+                        "failed solve does not expire the plan in force)")
     p.add_argument("--takeoff-alt", type=positive_float, default=5.0,
                    help="hover height before the hand-over, m (default 5)")
     p.add_argument("--metric", choices=("same", "trace"), default="same")
@@ -287,7 +291,8 @@ def _main(args) -> int:
                     seed=args.seed, out_dir=args.out, takeoff_alt_m=args.takeoff_alt,
                     daemon_log_level=str(args.daemon_log_level).upper(),
                     faults=tuple(args.fault), stall_timeout_s=args.stall_timeout,
-                    replan_period_s=args.replan_period, **horizon)
+                    replan_period_s=args.replan_period, plan_max_age_s=args.plan_max_age,
+                    **horizon)
     sys.stderr.write(f"cg-sim soak: {cfg.n_robots} vehicles, {cfg.duration_s:g} s, "
                      f"{len(cfg.faults)} faults, samples every {args.sample_period:g} s, "
                      f"output in {cfg.out_dir}\n")
