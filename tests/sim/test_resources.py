@@ -94,9 +94,10 @@ def test_fit_and_summary_on_made_up_samples(tmp_path):
 def test_cg_sim_soak_records_sane_resources_of_every_daemon(tmp_path):
     out = tmp_path / "soak"
     cmd = [sys.executable, "-m", "sim.cli", "soak", "--robots", "3", "--duration", "3",
-           "--sample-period", "0.5", "--profile", "--out", str(out)]
+           "--sample-period", "0.5", "--profile", "--plan-max-age", "6", "--out", str(out)]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-2000:]
+    assert "plan_max_age_s = 6.0" in (out / "swarm.toml").read_text()   # the daemons' config
     header, samples = read_samples(out / "resources.jsonl")
     assert header["robots"] == 3 and header["period_s"] == 0.5
     t = [s["t_sim_s"] for s in samples]
