@@ -1048,20 +1048,9 @@ class Daemon:
             self._twist_inbox.append(msg)
 
     @staticmethod
-    def _sample_time_at(hist, t_s: float) -> float:
-        """The time of the sample :meth:`_input_at` takes for ``t_s`` (age unbounded)."""
-        best = None
-        for t, _ in list(hist):
-            if t <= t_s + 1e-9 or best is None:
-                best = t
-            if t > t_s + 1e-9:
-                break
-        return t_s if best is None else float(best)
-
-    @staticmethod
-    def _input_at(hist, t_s: float, max_age_s: float) -> np.ndarray | None:
-        """The sample in force at ``t_s`` (the latest one not after it; else the earliest
-        one), if it is within ``max_age_s`` of ``t_s``."""
+    def _sample_at(hist, t_s: float, max_age_s: float) -> tuple[float, np.ndarray] | None:
+        """(time, value) of the sample in force at ``t_s`` (the latest one not after it;
+        else the earliest one), if it is within ``max_age_s`` of ``t_s``."""
         best = None
         for t, u in list(hist):     # a snapshot: the loop appends while the EKF thread reads
             if t <= t_s + 1e-9:
@@ -1073,7 +1062,13 @@ class Daemon:
                 break
         if best is None or abs(best[0] - t_s) > max_age_s:
             return None
-        return best[1]
+        return best
+
+    @staticmethod
+    def _input_at(hist, t_s: float, max_age_s: float) -> np.ndarray | None:
+        """The value of :meth:`_sample_at`."""
+        best = Daemon._sample_at(hist, t_s, max_age_s)
+        return None if best is None else best[1]
 
     def _held_twist_q(self, t_end_s: float, x_hat: np.ndarray,
                       yaw_var: float) -> np.ndarray | None:
@@ -1130,11 +1125,11 @@ class Daemon:
             # late (a loaded machine, a lost message): the last twist, held while the leader
             # is still a neighbour (its plan is smooth; zero was metres off within seconds
             # of a turn), zero after that
-            u = self._input_at(self._twist_hist, t_s, self.config.safety.neighbour_timeout_s)
-            if u is not None:
+            held = self._sample_at(self._twist_hist, t_s, self.config.safety.neighbour_timeout_s)
+            if held is not None:
                 self._counters["twist.held"] += 1
-                self._held_twist = (self._sample_time_at(self._twist_hist, t_s), u)
-                return u
+                self._held_twist = (float(held[0]), held[1])
+                return held[1]
             self._counters["twist.stale"] += 1
             return np.zeros(4)
         return u

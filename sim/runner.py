@@ -1333,7 +1333,6 @@ class SitlRun:
         files += [str(t.tlog.path) for t in self.taps]
         return files
 
-
     def _write_recording(self, partial: bool = False) -> list[str]:
         """recording.npz (truth, States, setpoints) and plans.json, from what the run has
         recorded so far; ``partial`` (an interrupted or failed run) marks the file with
