@@ -173,3 +173,21 @@ def test_held_twist_noise_is_the_increment_of_a_linear_growth():
     capped = Daemon.held_twist_q(0.0, 30.0, ref, x, yaw_var=0.5)
     assert math.isclose(capped[3, 3], YAW_UNINFORMED_VAR - 0.5)
     assert math.isclose(capped[0, 3], -x[1] * (YAW_UNINFORMED_VAR - 0.5))
+
+
+def test_the_daemons_held_twist_bookkeeping_adds_each_age_once():
+    """``Daemon._held_twist_q`` over the steps of one held stretch: the increments add up to
+    the whole stretch's noise (each age interval once, from the sample's time on), a step
+    with a fresh twist ends the stretch, and a new held sample starts its own."""
+    d = object.__new__(Daemon)            # the bookkeeping only: no bus, link or loop
+    d._held_twist, d._held_var_t_s, d._held_var_age_s = None, math.nan, 0.0
+    t_sample = 10.0
+    d._held_twist = (t_sample, TURNING)
+    total = sum(d._held_twist_q(t_sample + 0.3 + k * TS, FAR, 0.0) for k in range(10))
+    assert np.allclose(total, Daemon.held_twist_q(0.0, 0.3 + 9 * TS, TURNING, FAR))
+    assert d._held_twist_q(t_sample + 0.3 + 9 * TS, FAR, 0.0) is None   # that age is covered
+    d._held_twist = None                  # a fresh twist: the stretch ends
+    assert d._held_twist_q(t_sample + 1.0, FAR, 0.0) is None
+    d._held_twist = (t_sample + 2.0, TURNING)   # a new held sample: from its own time
+    q = d._held_twist_q(t_sample + 2.4, FAR, 0.0)
+    assert np.allclose(q, Daemon.held_twist_q(0.0, 0.4, TURNING, FAR))
