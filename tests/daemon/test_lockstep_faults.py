@@ -238,8 +238,10 @@ def test_a_daemon_waiting_after_a_neighbour_came_back_repeats_its_last_acknowled
     ls.peer = ls.open_peer()                              # ... and is re-established
     assert wait(lambda: 1 in ls.bus.alive())
     assert barrier.wait_all(2, 2 * RESYNC_S + WAIT_S), ls.d.counters()
+    # the daemon counts the repeat once its publish returned, which can be after the
+    # barrier already has it (a CI run read the counter in between: 0)
+    assert wait(lambda: ls.d.counters().get("lockstep.ack_repeated", 0) >= 1), ls.d.counters()
     c = ls.d.counters()
-    assert c.get("lockstep.ack_repeated", 0) >= 1, c
     assert late.latest_ticks()[2].step == 2          # the same ack: nothing was ticked
     assert c["tick.count"] == 3, c
 
