@@ -1072,16 +1072,11 @@ class Daemon:
 
     def _held_twist_q(self, t_end_s: float, x_hat: np.ndarray,
                       yaw_var: float) -> np.ndarray | None:
-        """Extra process noise of an EKF step ending at ``t_end_s`` whose leader twist is
-        a held one (:meth:`_twist_for`: ``twist.held``, the newest sample older than
-        ``twist_max_age_s``): what the leader did since that sample is an unknown constant
-        about it, sigma |ref| / 2 + BLIND_SIGMA_FLOOR per component (as for the own
-        input, :meth:`_blind_q`), turning the frame about the leader (times the distance).
-        The variance grows as (sigma a)^2 with ``a`` the held sample's age at the step's
-        end, from its time on.  Without it a 0.5 s forward clock jump, stepped through with
-        the last twist held while the leader turned at 0.65 rad/s, left two followers of
-        an 8-vehicle soak 3-5 m off with a small covariance: their ranges were gated
-        for good (docs/daemon.md).  None when the twist in force is not a held one."""
+        """Extra process noise (:meth:`held_twist_q`) of an EKF step ending at ``t_end_s``
+        whose leader twist is a held one (set by :meth:`_twist_for`: ``twist.held``): the
+        increment of the held sample's age not yet covered, so each age interval of a
+        stretch is added once.  None when the twist in force is not a held one (docs/daemon.md:
+        a 0.5 s clock jump stepped through without it left followers 3-5 m off, confident)."""
         held = self._held_twist
         if held is None:
             self._held_var_t_s, self._held_var_age_s = math.nan, 0.0
