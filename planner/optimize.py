@@ -67,6 +67,8 @@ __all__ = [
     "SolveStatus",
     "PlannerConfig",
     "COLLISION_RULES",
+    "CENTRAL_HESSIANS",
+    "CENTRAL_EXACT_MAX_ROBOTS",
     "advance_pose",
     "IN_FORCE",
     "NeighbourInfo",
@@ -104,6 +106,13 @@ MIN_IMPROVEMENT = 1e-3
 IN_FORCE = object()
 #: PlannerConfig.collision_rule values
 COLLISION_RULES = ("halfspace", "distance")
+#: PlannerConfig.central_hessian values
+CENTRAL_HESSIANS = ("auto", "exact", "limited-memory")
+#: ``central_hessian = "auto"``: the exact Hessian up to this many robots, the limited-memory
+#: one above.  Measured (docs/performance.md, "Centralized planner for 8 robots"): 3 robots
+#: build the exact-Hessian instance in 2-3 s; 8 robots did not within 8 GB, and with the
+#: Hessian supplied another way an iteration of the lifted problem took 2.6 s.
+CENTRAL_EXACT_MAX_ROBOTS = 3
 
 
 class Objective(str, enum.Enum):
@@ -178,6 +187,10 @@ class PlannerConfig:
     # half-spaces all the way forbid a pair to circle each other within one horizon)
     halfspace_window_s: float = math.inf
     max_wall_time_s: float = 0.5
+    # the centralized planner's Hessian: "exact" (the lifted multiple-shooting problem, as
+    # the local planners), "limited-memory" (single shooting, IPOPT's L-BFGS), or "auto"
+    # (exact up to CENTRAL_EXACT_MAX_ROBOTS robots)
+    central_hessian: str = "auto"
     relax_connectivity: bool = True   # on an infeasible solve, retry with relaxed tree edges
     max_iter: int = 200
     tol: float = 1e-4
@@ -196,6 +209,9 @@ class PlannerConfig:
         if self.collision_rule not in COLLISION_RULES:
             raise ValueError(f"collision_rule: expected one of {COLLISION_RULES}, "
                              f"got {self.collision_rule!r}")
+        if self.central_hessian not in CENTRAL_HESSIANS:
+            raise ValueError(f"central_hessian: expected one of {CENTRAL_HESSIANS}, "
+                             f"got {self.central_hessian!r}")
         if not (self.halfspace_window_s > 0):      # inf allowed: the whole horizon
             raise ValueError(f"halfspace_window_s: must be > 0, got {self.halfspace_window_s!r}")
         for name in ("max_wall_time_s", "tol", "separation_speed_m_s"):
@@ -436,7 +452,7 @@ class _Params:
         return np.concatenate(out)
 
 
-def _ipopt_options(cfg: PlannerConfig, warm: bool) -> dict:
+def _ipopt_options(cfg: PlannerConfig, warm: bool, hessian: str = "exact") -> dict:
     opts = {
         "print_time": False,
         "ipopt.print_level": 0,
@@ -452,6 +468,8 @@ def _ipopt_options(cfg: PlannerConfig, warm: bool) -> dict:
         # (docs/performance.md), no change on the local ones
         "ipopt.mumps_pivot_order": 0,
     }
+    if hessian == "limited-memory":
+        opts["ipopt.hessian_approximation"] = "limited-memory"
     if warm:
         opts.update({"ipopt.warm_start_init_point": "yes",
                      "ipopt.warm_start_bound_push": 1e-6,
@@ -546,11 +564,13 @@ class _Built:
     objective_fn: ca.Function       # (c, p) -> metric (unscaled, to be maximized)
     lift_fn: ca.Function            # (c, p) -> lifted entries at c
     constraints_fn: ca.Function     # (c, p) -> inequality rows at c (single shooting)
+    hessian: str = "exact"          # IPOPT's Hessian: "exact" or "limited-memory"
     solvers: dict = field(default_factory=dict)
 
     def solver(self, cfg: PlannerConfig, warm: bool):
         if warm not in self.solvers:
-            self.solvers[warm] = ca.nlpsol("cg_plan", "ipopt", self.nlp, _ipopt_options(cfg, warm))
+            self.solvers[warm] = ca.nlpsol("cg_plan", "ipopt", self.nlp,
+                                           _ipopt_options(cfg, warm, self.hessian))
         return self.solvers[warm]
 
 
@@ -725,6 +745,27 @@ def _build_central(cfg: PlannerConfig, n_robots: int, objective: Objective) -> _
         return trace_metric(gram) if objective is Objective.TRACE \
             else generalized_mean_min(gram, cfg.p)
     return _lifted(par, c, shootings, assemble, metric_of)
+
+
+@lru_cache(maxsize=8)
+def _build_central_single(cfg: PlannerConfig, n_robots: int, objective: Objective) -> _Built:
+    """The centralized problem in single shooting, for IPOPT's limited-memory Hessian.
+
+    Decision variables are the control points only; the objective and the inequality rows
+    are the lifted problem's single-shooting functions (the same metric and constraints).
+    Its exact Hessian is dense in all 4 N n variables, and the lifted form's KKT system
+    couples every sample through the ties of the n-1 blocks of G~o, so beyond a few robots
+    neither is affordable (docs/performance.md); L-BFGS on 4 N n variables is.
+    """
+    lifted = _build_central(cfg, n_robots, objective)
+    c = ca.SX.sym("c", lifted.n_c)
+    p = ca.SX.sym("p", lifted.params.size)
+    scale = p[lifted.params.index("scale")]
+    nlp = {"x": c, "p": p, "f": -lifted.objective_fn(c, p) / scale,
+           "g": lifted.constraints_fn(c, p)}
+    return _Built(lifted.params, lifted.n_c, 0, lifted.n_ineq, nlp, lifted.objective_fn,
+                  ca.Function("lift", [c, p], [ca.SX(0, 1)]), lifted.constraints_fn,
+                  hessian="limited-memory")
 
 
 def _status_from(stats: dict) -> SolveStatus:
@@ -1084,7 +1125,18 @@ class CentralPlanner(_Solver):
         self.current: list[InputSpline] | None = None
 
     @property
+    def hessian(self) -> str:
+        """The Hessian this planner's problem uses, "exact" or "limited-memory"
+        (``config.central_hessian`` with "auto" resolved)."""
+        mode = self.cfg.central_hessian
+        if mode == "auto":
+            return "exact" if self.n_robots <= CENTRAL_EXACT_MAX_ROBOTS else "limited-memory"
+        return mode
+
+    @property
     def built(self) -> _Built:
+        if self.hessian == "limited-memory":
+            return _build_central_single(self.cfg, self.n_robots, self.objective)
         return _build_central(self.cfg, self.n_robots, self.objective)
 
     def parameters(self, horizon_s, poses0, prior_info_z, inv_noise, tree_edges, clearance=None):

@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from flight.cli import int_at_least
+from planner import optimize as op
 from planner.model import (D_UP_M, is_connected, leader_frame_state, propagate_global,
                            rigidity_eigenvalue, rot_z, sensing_graph)
 from planner.spline import InputSpline
@@ -354,6 +355,9 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--replan-period", type=float, default=None, metavar="S",
                    help="replanning period T_r in s (default 3)")
+    p.add_argument("--central-hessian", choices=op.CENTRAL_HESSIANS, default=None,
+                   help="lambda_min's Hessian (default auto: exact for 3 robots, "
+                        "limited-memory for 8; docs/results.md)")
     p.add_argument("--quick", action="store_true",
                    help="1 configuration x 3 paths x 2 initial conditions")
     p.add_argument("--json", metavar="FILE", help="write every record and the summary")
@@ -362,8 +366,7 @@ def register(sub) -> None:
 
 
 def _main(args) -> int:
-    metrics = args.metrics or (("random", "lambda_min", "same", "trace") if args.robots == 3
-                               else ("random", "same", "trace"))
+    metrics = args.metrics or ("random", "lambda_min", "same", "trace")
     configs, paths, inits = (1, 3, 2) if args.quick else (args.configs, args.paths, args.inits)
     proto = Protocol.paper(args.robots, n_configs=configs, n_paths=paths, n_inits=inits,
                            metrics=metrics, seed=args.seed)
@@ -371,6 +374,10 @@ def _main(args) -> int:
         if not (np.isfinite(args.replan_period) and args.replan_period > 0):
             raise ValueError("--replan-period: must be > 0")
         proto = replace(proto, episode=replace(proto.episode, replan_period_s=args.replan_period))
+    if args.central_hessian is not None:
+        ep = proto.episode
+        proto = replace(proto, episode=replace(ep, planner=replace(
+            ep.planner, central_hessian=args.central_hessian)))
     logging.getLogger("planner.optimize").setLevel(logging.ERROR)
     sys.stderr.write(f"cg-sim experiment: {args.robots} robots, {configs} configurations x "
                      f"{paths} paths x {inits} initial conditions, metrics {', '.join(metrics)}, "

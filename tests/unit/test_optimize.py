@@ -160,6 +160,68 @@ def test_decentralized_same_reaches_fraction_of_centralized_lambda_min():
     assert lam_dec >= 0.40 * lam_cen
 
 
+def test_central_hessian_auto_picks_exact_for_three_robots_limited_memory_above():
+    assert op.CentralPlanner(op.PlannerConfig(), 3).hessian == "exact"
+    assert op.CentralPlanner(op.PlannerConfig(), op.CENTRAL_EXACT_MAX_ROBOTS + 1).hessian \
+        == "limited-memory"
+    forced = op.PlannerConfig(central_hessian="exact")
+    assert op.CentralPlanner(forced, 8).hessian == "exact"
+    with pytest.raises(ValueError, match="central_hessian"):
+        op.PlannerConfig(central_hessian="bfgs")
+
+
+def test_limited_memory_central_reaches_most_of_the_exact_optimum_and_keeps_constraints():
+    """The single-shooting, limited-memory centralized problem (what 8 robots fly) against
+    the exact-Hessian one on the same 3-robot start, judged by the exact lambda_min of the
+    whole G~c(-inf, tf) (numpy Gramian), and its distances on a grid 10x finer."""
+    q, plans = scenario(11)
+    n = 3
+    inv = gm.inverse_noise_pairs(R_INTENSITY, n)
+    parent = op.spanning_tree(q[:, :3])
+    edges = [(p, c) for c, p in parent.items()]
+    priors = [gm.prior_info_z(P0, q[j, 3]) for j in range(1, n)]
+    prior_z = gm.NumpyOps.block_diag(priors)
+    prior_x = np.linalg.inv(np.kron(np.eye(n - 1), P0))
+    fine = 10 * CFG.n_steps
+    h = TF / fine
+
+    def exact_lambda_min_and_distance(plan_list):
+        u = np.stack([p.zoh_inputs(h, fine) for p in plan_list], axis=1)
+        lam = np.linalg.eigvalsh(gm.constructability_gramian(q, u, h, noise_var=R_INTENSITY,
+                                                             prior_info=prior_x))[0]
+        poses, _ = gm.sample_trajectory(q, u, h)
+        d = min(np.linalg.norm(poses[:, a, :3] - poses[:, b, :3], axis=-1).min()
+                for a in range(n) for b in range(a + 1, n))
+        edge = max(np.linalg.norm(poses[1:, a, :3] - poses[1:, b, :3], axis=-1).max()
+                   for a, b in edges)
+        return lam, d, edge
+
+    solved = {}
+    for mode in ("exact", "limited-memory"):
+        cfg = op.PlannerConfig(max_wall_time_s=600.0, max_iter=400, central_hessian=mode)
+        planner = op.CentralPlanner(cfg, n)
+        assert planner.hessian == mode
+        res, out = planner.solve(0.0, TF, q, prior_z, inv, edges,
+                                 initial=[plans[i] for i in range(n)], warm=False)
+        assert res.status.accepted and not res.kept_previous, (mode, res.message)
+        solved[mode] = exact_lambda_min_and_distance(out)
+    lam_random = exact_lambda_min_and_distance([plans[i] for i in range(n)])[0]
+    lam_exact, lam_lbfgs = solved["exact"][0], solved["limited-memory"][0]
+    print(f"lambda_min: random {lam_random:.1f} exact {lam_exact:.1f} "
+          f"limited-memory {lam_lbfgs:.1f}")
+    assert lam_lbfgs > lam_random
+    # measured: limited-memory / exact = 1.005 on seed 11 (1.00-1.05 on seeds 3, 5, 7, 13:
+    # 400 L-BFGS iterations end at a local optimum at least as good as the exact solve's)
+    assert lam_lbfgs >= 0.95 * lam_exact
+    for mode, (_, d_min, edge_max) in solved.items():
+        # the rows hold at the optimizer's samples; between them a pair can close at most
+        # by the closing speed over a quarter step, which is what the requirement adds
+        assert d_min >= CFG.collision_m, (mode, d_min)
+        # tree edges: within keep_within at the samples; between them the same argument
+        assert edge_max <= CFG.keep_within_m + CFG.max_closing_speed_m_s * TF / CFG.n_steps / 4, \
+            (mode, edge_max)
+
+
 def test_timeout_keeps_previous_plan_and_says_so():
     q, plans = scenario(3)
     nbrs, priors = follower_problem(q, plans)
