@@ -15,7 +15,8 @@ Sections (``--only``):
   cold (fresh planner, zero and random initial guesses) and warm (receding re-solves: advance
   1 s along the plans, re-express everything in the leader's new frame, re-solve over the
   shrunk horizon with ``warm=True``);
-* ``central``: :class:`planner.optimize.CentralPlanner`, 3 robots, lambda_min, cold and warm;
+* ``central``: :class:`planner.optimize.CentralPlanner`, lambda_min, cold and warm; 3 robots
+  (``--central-robots 8``), its Hessian as ``--central-hessian`` says (default auto);
 * ``baseline``: the same local problems solved by scipy SLSQP on the control points only, with
   finite-difference gradients, single shooting, the same bounds and the same collision and
   connectivity samples evaluated numerically; compared with the cold CasADi/IPOPT solve from
@@ -53,8 +54,9 @@ from scipy.optimize import minimize
 
 from planner.gramian import constructability_gramian, inverse_noise_pairs, prior_info_z
 from planner.model import KAPPA, rot_z, wrap_angle
-from planner.optimize import (_EVAL_KINDS, CentralPlanner, LocalPlanner, NeighbourInfo, Objective,
-                              PlannerConfig, Role, _build_local, predict_poses, spanning_tree)
+from planner.optimize import (_EVAL_KINDS, CENTRAL_HESSIANS, CentralPlanner, LocalPlanner,
+                              NeighbourInfo, Objective, PlannerConfig, Role, _build_local,
+                              predict_poses, spanning_tree)
 from planner.spline import InputSpline
 
 __all__ = ["register", "run", "machine_info", "Scenario", "local_scenario", "slsqp_baseline"]
@@ -544,9 +546,10 @@ def slsqp_baseline(sc: Scenario, guess: InputSpline, max_iter: int = 200) -> dic
 
 
 # ----------------------------------------------------------------------------- central
-def bench_central(rng, repeats: int, wall_cap_s: float) -> dict:
-    n = 3
-    cfg = planner_config(n, wall_cap_s)
+def bench_central(rng, repeats: int, wall_cap_s: float, n_robots: int = 3,
+                  hessian: str = "auto") -> dict:
+    n = n_robots
+    cfg = replace(planner_config(n, wall_cap_s), central_hessian=hessian)
     inv = inverse_noise_pairs(noise_intensity(n), n)
     cold_zero, cold_rand, warm = [], [], []
     cp0 = CentralPlanner(cfg, n)
@@ -580,7 +583,7 @@ def bench_central(rng, repeats: int, wall_cap_s: float) -> dict:
         cz = CentralPlanner(cfg, n)
         (res, _), w, c = _timed(cz.solve, *args(poses, 0.0), warm=False)
         cold_zero.append((res, w, c))
-    return {"robots": n, "n_ctrl": cfg.n_ctrl, "n_steps": cfg.n_steps,
+    return {"robots": n, "n_ctrl": cfg.n_ctrl, "n_steps": cfg.n_steps, "hessian": cp0.hessian,
             "variables": cp0.built.n_c, "build_s": build_s, "wall_cap_s": wall_cap_s,
             "cold_zero": _solve_summary(cold_zero), "cold_random": _solve_summary(cold_rand),
             "warm": _solve_summary(warm)}
@@ -677,7 +680,8 @@ def markdown(report: dict) -> str:
         out.append("")
     if "central" in report:
         c = report["central"]
-        out += [f"## Centralized lambda_min, {c['robots']} robots (CentralPlanner.solve wall time)",
+        out += [f"## Centralized lambda_min, {c['robots']} robots, {c['hessian']} Hessian "
+                "(CentralPlanner.solve wall time)",
                 ""] + head
         for key, label in (("cold_zero", "cold, zero guess"), ("cold_random", "cold, random guess"),
                            ("warm", "warm re-solve (+1 s)")):
@@ -723,10 +727,11 @@ def _targets(report: dict) -> list[dict]:
             med = r[key]["wall"]["median_s"]
             out.append({"target": f"cold local median <= 400 ms, {n_nb} neighbours ({key})",
                         "measured": f"{_ms(med)} ms", "value_s": med, "met": bool(med <= 0.400)})
-    if "central" in report:
+    if report.get("central", {}).get("robots") == 3:
         for key in ("cold_zero", "cold_random", "warm"):
             med = report["central"][key]["wall"]["median_s"]
-            out.append({"target": f"centralized 3 robots median <= 1 s ({key})",
+            out.append({"target": f"centralized 3 robots median <= 1 s ({key}, "
+                                  f"{report['central']['hessian']} Hessian)",
                         "measured": f"{_ms(med)} ms", "value_s": med, "met": bool(med <= 1.0)})
     for r in report.get("baseline", []):
         ratio = r["speed_ratio_median"]
@@ -737,13 +742,15 @@ def _targets(report: dict) -> list[dict]:
 
 def run(sections=SECTIONS, repeats: int = 10, quick: bool = False, seed: int = 0,
         wall_cap_s: float = 5.0, baseline_repeats: int = 5, central_repeats: int | None = None,
-        central_wall_cap_s: float = 30.0) -> dict:
+        central_wall_cap_s: float = 30.0, central_robots: int = 3,
+        central_hessian: str = "auto") -> dict:
     """Run the selected sections; returns the JSON-ready report."""
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     report: dict = {"machine": machine_info(), "settings": {
         "seed": seed, "repeats": repeats, "quick": quick, "wall_cap_s": wall_cap_s,
-        "central_wall_cap_s": central_wall_cap_s,
+        "central_wall_cap_s": central_wall_cap_s, "central_robots": central_robots,
+        "central_hessian": central_hessian,
         "Ts_s": TS_S, "P0_diag": np.diag(P0).tolist(), "tf_s": TF_S,
         "range_variance_m2": {"3": _team_settings(3)[1], "8": _team_settings(8)[1]},
         "noise_intensity_m2s": {"3": noise_intensity(3), "8": noise_intensity(8)},
@@ -767,7 +774,8 @@ def run(sections=SECTIONS, repeats: int = 10, quick: bool = False, seed: int = 0
             report["baseline"] = base
     if "central" in sections:
         report["central"] = bench_central(
-            rng, central_repeats if central_repeats else max(1, repeats // 2), central_wall_cap_s)
+            rng, central_repeats if central_repeats else max(1, repeats // 2), central_wall_cap_s,
+            central_robots, central_hessian)
     report["targets"] = _targets(report)
     report["machine"]["loadavg_end"] = list(os.getloadavg())
     report["elapsed_s"] = time.perf_counter() - start
@@ -794,7 +802,8 @@ def _main(args: argparse.Namespace) -> int:
                  wall_cap_s=args.wall_cap,
                  baseline_repeats=args.baseline_repeats if args.baseline_repeats else
                  (1 if args.quick else 5),
-                 central_repeats=args.central_repeats, central_wall_cap_s=args.central_wall_cap)
+                 central_repeats=args.central_repeats, central_wall_cap_s=args.central_wall_cap,
+                 central_robots=args.central_robots, central_hessian=args.central_hessian)
     text = markdown(report)
     to_stdout = args.json == "-"
     (sys.stderr if to_stdout else sys.stdout).write(text)
@@ -825,6 +834,11 @@ def register(subparsers) -> None:
                         "planner's own default is 0.5 s and would truncate slow solves)")
     p.add_argument("--central-repeats", type=int, default=None,
                    help="scenarios of the centralized problem (default repeats // 2)")
+    p.add_argument("--central-robots", type=int, choices=(3, 8), default=3,
+                   help="robots of the centralized problem (default 3, the issue's target)")
+    p.add_argument("--central-hessian", choices=CENTRAL_HESSIANS, default="auto",
+                   help="the centralized problem's Hessian (default auto: exact for 3 robots, "
+                        "limited-memory above)")
     p.add_argument("--central-wall-cap", type=float, default=30.0,
                    help="IPOPT wall-time cap per centralized solve, s (default 30)")
     p.set_defaults(func=_main)

@@ -1123,6 +1123,11 @@ class _FilterBase:
         self.counters: dict[UpdateStatus, int] = {s: 0 for s in UpdateStatus}
         self.n_predictions = 0
         self.n_batch_solves = 0
+        # batch solves not made: the history held fewer ranges than the state has components
+        # while the filter had fused more than that by covariance intersection (not in the
+        # history), so the solve could only have returned the prior (docs/estimation.md)
+        self.n_batch_skipped = 0
+        self._ci_rows_fused = 0                  # CI-fused ranges since the filter's start
         self._x_start = self.x.copy()
         self._P_start = self.P.copy()
         self._x0_map: np.ndarray | None = None
@@ -1173,6 +1178,30 @@ class _FilterBase:
             return
         while self._pending_batches and elapsed >= self._pending_batches[0] - 0.5 * self.config.ts_s:
             self._pending_batches.pop(0)
+        n_exact = sum(e[3].size for e in self._history.events)
+        if n_exact < self.x.size and self._ci_rows_fused > n_exact:
+            # the history cannot determine the state beyond the prior, and the filter knows
+            # more: a follower out of the leader's range holds only CI-fused neighbour
+            # ranges, none of them in the history, and its batch solve returned the prior
+            # (in an 8-robot run, 13 m off with the prior's 1.1 rad yaw error)
+            self.n_batch_skipped += 1
+        else:
+            self._batch_solve()
+        if not self._pending_batches:
+            nxt = self._next_batch_time(elapsed)
+            if nxt is not None:
+                # keep the history; meanwhile first-estimate Jacobians along the MAP trajectory
+                self._pending_batches.append(nxt)
+                self.n_batch_extensions += 1
+                if self.config.first_estimate_jacobians:
+                    self._x_lin = self.x.copy()
+                return
+            self._history = None
+            if self.config.first_estimate_jacobians:
+                self._x_lin = self.x.copy()
+
+    def _batch_solve(self) -> bool:
+        """One batch MAP solve of the history; x and P are replaced if it succeeded."""
         try:
             x_end, P_end, x0_map, _, _, cost, n_res = batch_map(
                 self._x_start, self._P_start, self._history, x0_init=self._x0_map,
@@ -1212,18 +1241,7 @@ class _FilterBase:
             x_end[3::KAPPA] = wrap_angle(x_end[3::KAPPA])
             self.x, self.P, self._x0_map = x_end, P_end, x0_map
             self.n_batch_solves += 1
-        if not self._pending_batches:
-            nxt = self._next_batch_time(elapsed)
-            if nxt is not None:
-                # keep the history; meanwhile first-estimate Jacobians along the MAP trajectory
-                self._pending_batches.append(nxt)
-                self.n_batch_extensions += 1
-                if self.config.first_estimate_jacobians:
-                    self._x_lin = self.x.copy()
-                return
-            self._history = None
-            if self.config.first_estimate_jacobians:
-                self._x_lin = self.x.copy()
+        return bool(good)
 
     def curvature_ratio(self) -> float:
         """Largest curvature ratio ``c`` (:func:`range_curvature_moments`) over the followers."""
@@ -1317,6 +1335,8 @@ class _FilterBase:
                 good = False
             if good:
                 self.x, self.P = x_new, P_new
+                if use_ci:
+                    self._ci_rows_fused += group.size
             for k in group:
                 statuses[idx[k]] = UpdateStatus.ACCEPTED if good else UpdateStatus.REJECTED_NUMERICAL
         self._count(statuses)

@@ -109,3 +109,21 @@ def test_the_baselines_constraint_rows_are_the_planners():
     assert np.min(sc.cfg.collision_lower_bounds(1.2, 0.0, sc.horizon_s)) < 0
     assert ours.shape == planner_rows.shape
     assert np.allclose(ours, planner_rows, atol=1e-9)
+
+
+def test_bench_central_with_the_limited_memory_hessian(tmp_path, capsys):
+    """`--central-hessian limited-memory` benches that problem and says so; the cold solve
+    it times is a real one (a plan accepted)."""
+    out = tmp_path / "central.json"
+    assert main(["bench", "--only", "central", "--central-repeats", "1", "--central-hessian",
+                 "limited-memory", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    central = report["central"]
+    assert central["robots"] == 3 and central["hessian"] == "limited-memory"
+    assert report["settings"]["central_hessian"] == "limited-memory"
+    assert central["cold_random"]["wall"]["n"] == 1 and central["warm"]["wall"]["n"] >= 1
+    assert set(central["cold_random"]["status"]) <= {"optimal", "acceptable", "feasible"}
+    for key, value in _times(central):
+        assert math.isfinite(value) and value > 0, (key, value)
+    assert any("limited-memory Hessian" in t["target"] for t in report["targets"])
+    assert "3 robots, limited-memory Hessian" in capsys.readouterr().out
