@@ -638,3 +638,41 @@ def test_extra_process_noise_adds_to_the_predicted_covariance_and_bad_noise_chan
         x, P = b.x.copy(), b.P.copy()
         assert not b.predict(u_i, u_1, q_extra=bad)
         assert np.array_equal(b.x, x) and np.array_equal(b.P, P)
+
+
+def test_batch_solve_is_skipped_when_its_history_holds_none_of_the_fused_ranges():
+    """A follower beyond Du of the leader ranges only three other followers, fused by
+    covariance intersection, which the batch history does not hold.  A batch solve from that
+    history has nothing but the prior and put the follower back on its prior's yaw error
+    (an 8-robot experiment's follower ended 13 m off that way).  So at 8.05 s, just after the
+    last scheduled batch time, the estimate must keep what the ranges gave it: a yaw error
+    below one prior sigma (0.55 rad; measured 0.34, and 0.91 with the batch solves made) and
+    a NEES below the chi2(4) 99.9 % point (18.5) on this seed."""
+    cfg = EstimationConfig()
+    rng = np.random.default_rng(5)
+    k_steps = int(round(8.05 / cfg.ts_s))
+    q0 = np.array([[0.0, 0.0, 0.0, 0.0],           # leader, 10 m from everyone else
+                   [10.0, 0.0, 0.0, 0.3],          # the filter's robot
+                   [13.0, 1.0, 0.3, 0.0], [9.0, 3.5, -0.2, 1.0], [11.0, -3.5, 0.1, -2.0]])
+    u = np.zeros((k_steps, 5, KAPPA))
+    u[:, 1] = 0.5 * random_inputs(rng, 1, k_steps, cfg.ts_s)[:, 0]   # only it moves
+    q = propagate_global(q0, u, cfg.ts_s)
+    x_true = leader_frame_state(q)                                    # (K+1, 4, 4)
+    x0 = x_true[0, 0].copy()
+    x0[:3] += np.array([0.4, -0.3, 0.2])
+    x0[3] += 1.1                                                      # 2 sigma of P0's yaw
+    f = DecentralizedEKF(1, x0, config=cfg)
+    p_nbr = np.diag([1e-4, 1e-4, 1e-4, 1e-4])
+    for k in range(k_steps):
+        f.predict(u[k, 1], u[k, 0])
+        meas = []
+        for j in (2, 3, 4):
+            d = np.linalg.norm(q[k + 1, 1, :3] - q[k + 1, j, :3])
+            assert d < cfg.d_up_m and np.linalg.norm(q[k + 1, 1, :3] - q[k + 1, 0, :3]) > cfg.d_up_m
+            meas.append(RangeMeasurement(float(d + rng.normal(0.0, math.sqrt(cfg.r_m2))), j,
+                                         x_true[k + 1, j - 1], p_nbr))
+        f.update(meas)
+    assert f.n_batch_skipped == len(cfg.batch_times_s) and f.n_batch_solves == 0
+    yaw_err = abs((f.x_hat_i[3] - x_true[-1, 0, 3] + np.pi) % (2 * np.pi) - np.pi)
+    assert yaw_err < 0.55, yaw_err          # one prior sigma
+    assert nees(x_true[-1, 0], f.x_hat_i, f.P_i) < chi2.ppf(0.999, KAPPA)
