@@ -13,6 +13,8 @@ conditions (Section VI of the paper), so planning and replaying are separate.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -66,8 +68,13 @@ class EpisodeConfig:
     def n_steps(self) -> int:
         return int(round(self.tf_s / self.ts_s))
 
-    def estimation(self) -> EstimationConfig:
-        return EstimationConfig(ts_s=self.ts_s, range_var_m2=self.r_m2, d_up_m=self.d_up_m)
+    def estimation(self, fully_connected: bool = False) -> EstimationConfig:
+        """The filters' configuration; ``fully_connected`` (the random baseline, every pair
+        measured at any distance) lets them use ranges beyond Du, which they reject
+        otherwise (until session 10 the baseline's ranges beyond Du were generated and then
+        dropped by its filters)."""
+        return EstimationConfig(ts_s=self.ts_s, range_var_m2=self.r_m2,
+                                d_up_m=math.inf if fully_connected else self.d_up_m)
 
 
 def measure_ranges(q, rng, r_m2: float, d_up_m: float, fully_connected: bool):
@@ -112,8 +119,8 @@ class Replay:
     x_hat: np.ndarray                 # (K+1, N-1, 4)
 
 
-def _decentralized_filters(x0_hat, cfg: EpisodeConfig):
-    est = cfg.estimation()
+def _decentralized_filters(x0_hat, cfg: EpisodeConfig, fully_connected: bool = False):
+    est = cfg.estimation(fully_connected)
     return {i: DecentralizedEKF(i, x0_hat[i - 1], config=est) for i in range(1, x0_hat.shape[0] + 1)}
 
 
@@ -318,13 +325,13 @@ def replay(q0, inputs, x0_hat, rng, cfg: EpisodeConfig, fully_connected: bool,
     """Run the EKF on an executed input sequence with fresh range noise."""
     q0 = np.asarray(q0, dtype=float)
     n = q0.shape[0]
-    est = cfg.estimation()
+    est = cfg.estimation(fully_connected)
     true = propagate_global(q0, inputs, cfg.ts_s)
     x_true = leader_frame_state(true)
     if centralized:
         ekf = CentralizedEKF(n, x0_hat, config=est)
     else:
-        filters = _decentralized_filters(x0_hat, cfg)
+        filters = _decentralized_filters(x0_hat, cfg, fully_connected)
     lam = np.zeros(inputs.shape[0] + 1)
     x_hat = np.zeros((inputs.shape[0] + 1, n - 1, KAPPA))
 

@@ -182,3 +182,28 @@ def test_a_pair_cut_off_from_the_leader_plans_its_way_back():
         to_group = np.min([np.linalg.norm(tp[:, r, :3] - tp[:, j, :3], axis=1) for j in (0, 1)],
                           axis=0)
         assert to_group[-1] <= cfg.planner.d_up_m, (r, to_group[-1])
+
+
+def test_random_baselines_filters_use_the_ranges_beyond_du():
+    """The random baseline flies with the sensing graph taken as fully connected (the paper):
+    its filters must use the ranges it measures beyond Du, not drop them.  A follower 10 m
+    from the leader, both moving: with every pair measured its lambda_max(P(tf)) falls far
+    below what dead reckoning from P0 leaves (the same replay without the far ranges)."""
+    from sim.kinematic import replay
+    cfg = EpisodeConfig(tf_s=5.0)
+    k = cfg.n_steps
+    q0 = np.array([[0.0, 0.0, 0.0, 0.0], [10.0, 0.0, 0.0, 0.5]])
+    t = (np.arange(k) + 0.5) * cfg.ts_s
+    inputs = np.zeros((k, 2, 4))
+    inputs[:, 1, 0], inputs[:, 1, 1], inputs[:, 1, 3] = np.cos(t), np.sin(0.7 * t), 0.3
+    inputs[:, 0, 1] = 0.5 * np.cos(0.5 * t)
+    x0_hat = np.array([[10.3, -0.2, 0.1, 0.6]])
+    full = replay(q0, inputs, x0_hat, np.random.default_rng(0), cfg, fully_connected=True)
+    cut = replay(q0, inputs, x0_hat, np.random.default_rng(0), cfg, fully_connected=False)
+    # without any range P only grows from P0 (largest variance 0.4 m^2); with the 100
+    # leader ranges it shrinks, least along the rotation about the leader (one range
+    # neighbour: motion makes it observable slowly).  Measured 0.37 against 1.76 m^2; the
+    # two were equal when the filters dropped the far ranges
+    assert cut.lambda_max_p >= 0.4
+    assert full.lambda_max_p < 0.5 * cut.lambda_max_p
+    assert full.trace_p < 0.5 * cut.trace_p
