@@ -1200,7 +1200,7 @@ class _FilterBase:
             if self.config.first_estimate_jacobians:
                 self._x_lin = self.x.copy()
 
-    def _batch_solve(self) -> bool:
+    def _batch_solve(self) -> None:
         """One batch MAP solve of the history; x and P are replaced if it succeeded."""
         try:
             x_end, P_end, x0_map, _, _, cost, n_res = batch_map(
@@ -1241,7 +1241,6 @@ class _FilterBase:
             x_end[3::KAPPA] = wrap_angle(x_end[3::KAPPA])
             self.x, self.P, self._x0_map = x_end, P_end, x0_map
             self.n_batch_solves += 1
-        return bool(good)
 
     def curvature_ratio(self) -> float:
         """Largest curvature ratio ``c`` (:func:`range_curvature_moments`) over the followers."""

@@ -109,7 +109,7 @@ COLLISION_RULES = ("halfspace", "distance")
 #: PlannerConfig.central_hessian values
 CENTRAL_HESSIANS = ("auto", "exact", "limited-memory")
 #: ``central_hessian = "auto"``: the exact Hessian up to this many robots, the limited-memory
-#: one above.  Measured (docs/performance.md, "Centralized planner for 8 robots"): 3 robots
+#: one above.  Measured (docs/results.md, "Centralized planner for 8 robots"): 3 robots
 #: build the exact-Hessian instance in 2-3 s; 8 robots did not within 8 GB, and with the
 #: Hessian supplied another way an iteration of the lifted problem took 2.6 s.
 CENTRAL_EXACT_MAX_ROBOTS = 3
@@ -755,7 +755,8 @@ def _build_central_single(cfg: PlannerConfig, n_robots: int, objective: Objectiv
     are the lifted problem's single-shooting functions (the same metric and constraints).
     Its exact Hessian is dense in all 4 N n variables, and the lifted form's KKT system
     couples every sample through the ties of the n-1 blocks of G~o, so beyond a few robots
-    neither is affordable (docs/performance.md); L-BFGS on 4 N n variables is.
+    neither is affordable (docs/results.md, "Centralized planner for 8 robots"); L-BFGS on
+    4 N n variables is.
     """
     lifted = _build_central(cfg, n_robots, objective)
     c = ca.SX.sym("c", lifted.n_c)

@@ -75,9 +75,11 @@ def test_a_late_lockstep_daemon_acknowledges_every_step_and_sends_one_setpoint_p
     n_sp = len(veh.last_setpoints(10_000))
     assert ticks_alive - 1 <= n_sp <= ticks_alive, (n_sp, ticks_alive, wall)
     assert streamer.status.value == "streaming" and streamer.zero_sent_count == 0
-    # the ack's fence names the newest State the daemon published
+    # the ack's fence names the newest State the daemon published (States and acks travel
+    # on different keys: the newest State can reach this subscriber after the ack naming it,
+    # so the newest one is looked up again while waiting)
+    assert wait(lambda: sim.latest_ticks()[2].state_t_s == max(s.t_s for s in states))
     last = max(states, key=lambda s: s.t_s)
-    assert wait(lambda: sim.latest_ticks()[2].state_t_s == last.t_s)
     assert abs(last.t_s - (bus.latest_clock().t_s - cfg.estimation.lag)) < 1e-6
     stop.set()
     th.join(10.0)
