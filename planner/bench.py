@@ -462,7 +462,7 @@ def _constraint_values(sc: Scenario, ctrl_flat: np.ndarray, nbr_pos: list, tree:
     (sample 0, which no decision changes, is left out as in the planner) and neighbour,
     ``d - (yl + clearance + L h / 4) - lb >= 0`` with the separation rule's lower bound
     ``lb`` (``PlannerConfig.collision_lower_bounds``: a pair found too close must separate),
-    and on tree edges ``max(keep_within, d0 - v_sep t) - d >= 0`` (an edge found too long
+    and on tree edges ``max(keep_within, d0 - v_edge t) - d >= 0`` (an edge found too long
     must shrink)."""
     cfg = sc.cfg
     own_all = _own_positions(sc, ctrl_flat)
@@ -478,7 +478,7 @@ def _constraint_values(sc: Scenario, ctrl_flat: np.ndarray, nbr_pos: list, tree:
         rows.append(d - required - clearance
                     - cfg.collision_lower_bounds(d0, clearance, sc.horizon_s))
         if is_tree:
-            rows.append(np.maximum(cfg.keep_within_m, d0 - cfg.separation_speed_m_s * t_s) - d)
+            rows.append(np.maximum(cfg.keep_within_m, d0 - cfg.edge_shrink_speed_m_s * t_s) - d)
     return np.concatenate(rows)
 
 

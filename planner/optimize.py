@@ -175,6 +175,9 @@ class PlannerConfig:
     # a pair found closer than the collision distance at planning time must separate at
     # least this fast until it is clear again (otherwise the problem is infeasible)
     separation_speed_m_s: float = 0.25
+    # a spanning-tree edge found longer than keep_within_m at planning time must shrink at
+    # least this fast until it is within (a group cut off from the leader must come back)
+    edge_shrink_speed_m_s: float = 0.25
     # how a robot keeps yl from a neighbour's predicted samples (docs/math.md):
     # "halfspace": on its own side of the plane between its own plan in force and the
     # neighbour's, at every sample, with half the requirement (consistent when both ends
@@ -214,7 +217,8 @@ class PlannerConfig:
                              f"got {self.central_hessian!r}")
         if not (self.halfspace_window_s > 0):      # inf allowed: the whole horizon
             raise ValueError(f"halfspace_window_s: must be > 0, got {self.halfspace_window_s!r}")
-        for name in ("max_wall_time_s", "tol", "separation_speed_m_s"):
+        for name in ("max_wall_time_s", "tol", "separation_speed_m_s",
+                     "edge_shrink_speed_m_s"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
@@ -614,7 +618,7 @@ def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of
 
 def _constraint_block(own_cols, nbr_cols, h, cfg, clearance, halfspace=None):
     """Collision and connectivity constraints to one neighbour, one per sample (>= 0 when
-    satisfied): ``d - (yl + L h / 4)`` and ``max(keep_within, d0 - v_sep t_s) - d``.
+    satisfied): ``d - (yl + L h / 4)`` and ``max(keep_within, d0 - v_edge t_s) - d``.
 
     ``halfspace`` = (normals, d_ref, inside) (``collision_rule`` "halfspace"): at the samples
     with ``inside`` 1 (those within ``halfspace_window_s``) the collision row is
@@ -633,7 +637,7 @@ def _constraint_block(own_cols, nbr_cols, h, cfg, clearance, halfspace=None):
     can change, so it is left out (otherwise robots found too close would make every
     problem infeasible).  For the same reason a tree edge found longer than keep_within at
     the planning instant (``d0``: sample 0, parameters only) must shrink at
-    ``separation_speed_m_s`` until it is within, and never grow: ``keep_within - d`` alone
+    ``edge_shrink_speed_m_s`` until it is within, and never grow: ``keep_within - d`` alone
     asked a 6.9 m edge to be at 5 m h/2 later, the problem was infeasible, and the retry
     without tree edges let robots fly off (docs/results.md, Table III).
     """
@@ -641,7 +645,7 @@ def _constraint_block(own_cols, nbr_cols, h, cfg, clearance, halfspace=None):
     d = d_all[1:]
     required = cfg.collision_m + clearance + cfg.max_closing_speed_m_s * h / 4.0
     t_s = ca.DM(0.5 * np.arange(1, d_all.shape[0])) * h
-    allowed = ca.fmax(cfg.keep_within_m, d_all[0] - cfg.separation_speed_m_s * t_s)
+    allowed = ca.fmax(cfg.keep_within_m, d_all[0] - cfg.edge_shrink_speed_m_s * t_s)
     if halfspace is None:
         return [d - required, allowed - d]
     normals, d_ref, inside = halfspace
@@ -1069,7 +1073,7 @@ class LocalPlanner(_Solver):
         for k, nb in enumerate(neighbours):
             if nb.tree_edge:
                 d0 = self._edge_d0(values, k)
-                allowed = np.maximum(cfg.keep_within_m, d0 - cfg.separation_speed_m_s * t_s)
+                allowed = np.maximum(cfg.keep_within_m, d0 - cfg.edge_shrink_speed_m_s * t_s)
                 out[self._connectivity_rows(k)] = allowed - max(cfg.keep_within_m, d0)
         return out
 

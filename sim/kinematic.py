@@ -257,7 +257,7 @@ def plan_episode(q0, initial_plans: list[InputSpline], metric: str, x0_hat, rng,
                 # its way back instead of flying on (which lost robots in Table III,
                 # docs/results.md).  Its tree edge is the nearest robot of the leader's tree
                 # by the broadcast estimates (communication outreaches the ranging radio), a
-                # long edge that must shrink at separation_speed_m_s; every robot is in its
+                # long edge that must shrink at edge_shrink_speed_m_s; every robot is in its
                 # view for collision avoidance (beyond Du they add no information)
                 conn["no_neighbour_skips"] += not view      # (name kept: no neighbour in range)
                 conn["recovery_solves"] += 1

@@ -139,7 +139,7 @@ def test_a_robot_beyond_range_of_everyone_plans_its_way_back():
     # Table III lost robots that were beyond Du of all others: nobody re-planned them and
     # they flew on.  Robot 2 starts 9 m from the nearest robot: it now plans with the
     # nearest robot (by the broadcast estimates) as a long tree edge, which may never grow
-    # and must shrink at separation_speed_m_s (0.25 m/s) against the predicted motion.
+    # and must shrink at edge_shrink_speed_m_s against the predicted motion.
     from sim.kinematic import plan_episode
     from planner.model import leader_frame_state
     cfg = EpisodeConfig(tf_s=6.0, replan_period_s=1.5, min_horizon_s=1.0,
@@ -155,7 +155,7 @@ def test_a_robot_beyond_range_of_everyone_plans_its_way_back():
     tp = ep.true_poses
     nearest = np.min([np.linalg.norm(tp[:, 2, :3] - tp[:, j, :3], axis=1) for j in (0, 1)], axis=0)
     assert nearest.max() <= 9.0 + 1e-6
-    assert nearest[-1] <= 9.0 - cfg.planner.separation_speed_m_s * cfg.tf_s
+    assert nearest[-1] <= 9.0 - cfg.planner.edge_shrink_speed_m_s * cfg.tf_s
     # back within range before tf: the steps it spent beyond Du of all are fewer than all
     assert ep.connectivity["isolated_robot_steps"] < cfg.n_steps
 

@@ -332,7 +332,7 @@ def test_long_tree_edge_must_shrink_and_is_not_relaxed():
     nbrs, priors = follower_problem(q, plans)
     planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
     # a tree-edge neighbour (hovering) 6.5 m away, beyond keep_within (5 m): the edge must
-    # shrink at separation_speed_m_s until within, which is feasible, so no relaxation
+    # shrink at edge_shrink_speed_m_s until within, which is feasible, so no relaxation
     far = q[1].copy()
     far[0] += 6.5
     res = planner.solve(0.0, TF, q[1], priors[1],
@@ -340,7 +340,7 @@ def test_long_tree_edge_must_shrink_and_is_not_relaxed():
     assert res.status.converged and "relaxed" not in res.message
     own = op.predict_poses(q[1], res.plan, 0.0, TF, CFG.n_steps)[1:, :3]
     t_s = 0.5 * TF / CFG.n_steps * np.arange(1, CFG.n_samples)
-    allowed = np.maximum(CFG.keep_within_m, 6.5 - CFG.separation_speed_m_s * t_s)
+    allowed = np.maximum(CFG.keep_within_m, 6.5 - CFG.edge_shrink_speed_m_s * t_s)
     assert np.all(np.linalg.norm(own - far[:3], axis=1) <= allowed + 1e-3)
 
 
@@ -349,14 +349,14 @@ def test_infeasible_connectivity_is_relaxed_but_collision_never_is():
     nbrs, priors = follower_problem(q, plans)
     # shrinking a 6.5 m edge at 5 m/s is beyond the input box: infeasible with the edge,
     # so the tree edge is dropped and the solve retried
-    planner = op.LocalPlanner(replace(CFG, separation_speed_m_s=5.0), op.Role.FOLLOWER, 2)
+    planner = op.LocalPlanner(replace(CFG, edge_shrink_speed_m_s=5.0), op.Role.FOLLOWER, 2)
     far = q[1].copy()
     far[0] += 6.5
     res = planner.solve(0.0, TF, q[1], priors[1],
                         [op.NeighbourInfo(0, far, None, nbrs[0].inv_noise, tree_edge=True)])
     assert res.status.converged and "connectivity relaxed" in res.message
     strict = op.LocalPlanner(op.PlannerConfig(max_wall_time_s=20.0, relax_connectivity=False,
-                                              separation_speed_m_s=5.0),
+                                              edge_shrink_speed_m_s=5.0),
                              op.Role.FOLLOWER, 2)
     res = strict.solve(0.0, TF, q[1], priors[1],
                        [op.NeighbourInfo(0, far, None, nbrs[0].inv_noise, tree_edge=True)])
