@@ -224,7 +224,8 @@ class SolverWorker:
 
     def _run(self) -> None:
         try:
-            self.planner.built  # build the CasADi problem once, before the first deadline
+            # build the CasADi problem and its IPOPT instances once, before the first deadline
+            self.planner.prepare()
         except Exception:  # pragma: no cover - a build failure shows on every solve
             log.exception("building the planning problem failed")
         self.ready.set()

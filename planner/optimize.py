@@ -922,6 +922,13 @@ class LocalPlanner(_Solver):
     def built(self) -> _Built:
         return _build_local(self.cfg, self.role, self.n_slots, self.objective)
 
+    def prepare(self) -> None:
+        """Build the problem and both IPOPT instances (cold and warm-started) now, so that
+        the first solves do not pay for them (about 0.5 s each on the build machine)."""
+        built = self.built
+        for warm in (False, True):
+            built.solver(self.cfg, warm)
+
     def parameters(self, t0_s: float, horizon_s: float, own_pose0, own_prior_info_z,
                    neighbours: Sequence[NeighbourInfo],
                    own_plan: InputSpline | None | object = IN_FORCE) -> tuple[dict, np.ndarray]:

@@ -51,6 +51,7 @@ from flight.link import (LOCKSTEP_MARKER_COMPONENT_ID, LOCKSTEP_MARKER_SYSTEM_ID
                          parse_lockstep_marker)
 from flight.protocol import mavlink2
 from flight.tlog import TlogWriter
+from planner.daemon import LOCKSTEP_NAMED_LOST_S
 from planner.model import leader_frame_state, rigidity_eigenvalue, rot_z, wrap_angle
 from planner.peers import Kind, PeerBus, Plan, State, Status, TickAck, zenoh_config
 from sim.autopilot import AutopilotConfig, FlightMode, LandedState
@@ -152,6 +153,13 @@ class RunConfig:
                 raise ValueError(f"{name}: need a positive number, got {v!r}")
         if self.takeoff_alt_m < 1.5:
             raise ValueError("takeoff_alt_m: at least 1.5 m")
+        if self.stall_timeout_s <= LOCKSTEP_NAMED_LOST_S:
+            # a daemon frozen right after its TickAck leaves its neighbours waiting that long
+            # for the Plan the ack names (the ack, at a higher priority, can overtake it):
+            # a shorter stall timeout names them as stalled too
+            raise ValueError(f"stall_timeout_s: need more than the daemons' wait for a named "
+                             f"message ({LOCKSTEP_NAMED_LOST_S:.0f} s), got "
+                             f"{self.stall_timeout_s!r}")
         check_faults(self.faults, self.n_robots, self.duration_s, self.realtime)
 
 

@@ -21,3 +21,10 @@ def test_obstacle_option_builds_a_box_with_optional_yaw():
 def test_bad_obstacle_option_is_a_clear_argparse_error(text, match):
     with pytest.raises(argparse.ArgumentTypeError, match=match):
         obstacle_arg(text)
+
+
+def test_a_stall_timeout_within_the_daemons_named_message_wait_is_refused():
+    from planner.daemon import LOCKSTEP_NAMED_LOST_S
+    with pytest.raises(ValueError, match="stall_timeout_s: need more than"):
+        RunConfig(stall_timeout_s=LOCKSTEP_NAMED_LOST_S)
+    assert RunConfig(stall_timeout_s=LOCKSTEP_NAMED_LOST_S + 1.0).stall_timeout_s > LOCKSTEP_NAMED_LOST_S

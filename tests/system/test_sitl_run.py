@@ -253,11 +253,15 @@ def test_a_frozen_daemon_stalls_the_barrier_and_the_error_names_it(tmp_path):
             os.kill(d.proc.pid, signal.SIGSTOP)      # alive, but it acknowledges nothing
             frozen["pids"] = [x.proc.pid for x in run.daemons]
 
-    run = SitlRun(RunConfig(duration_s=6.0, seed=1, out_dir=str(tmp_path), stall_timeout_s=5.0),
+    # the neighbours of a daemon frozen right after its TickAck wait LOCKSTEP_NAMED_LOST_S
+    # (5 s) for the Plan that ack names (at a lower priority, it can still be in the frozen
+    # process): the run's stall timeout must be longer, or it names them too (a CI flake
+    # at 5 s)
+    run = SitlRun(RunConfig(duration_s=6.0, seed=1, out_dir=str(tmp_path), stall_timeout_s=8.0),
                   progress)
     t0 = time.monotonic()
     with pytest.raises(RunError, match=r"daemons \[3\] did not acknowledge clock step \d+ "
-                                       r"\(t = [\d.]+ s\) within 5 s of wall time") as info:
+                                       r"\(t = [\d.]+ s\) within 8 s of wall time") as info:
         run.run()
     assert frozen and "last lines of" in str(info.value) and "daemon3.log" in str(info.value)
     assert time.monotonic() - t0 < 120.0
