@@ -177,7 +177,11 @@ class PlannerConfig:
     separation_speed_m_s: float = 0.25
     # a spanning-tree edge found longer than keep_within_m at planning time must shrink at
     # least this fast until it is within (a group cut off from the leader must come back)
-    edge_shrink_speed_m_s: float = 0.25
+    edge_shrink_speed_m_s: float = 0.5
+    # the last relaxation of an infeasible problem's tree edges: instead of hard rows, each
+    # tree edge's growth beyond max(keep_within_m, d0) is penalized, this weight times the
+    # mean over the samples of its square (objective scaled to ~1 at the initial guess)
+    edge_penalty_per_m2: float = 10.0
     # how a robot keeps yl from a neighbour's predicted samples (docs/math.md):
     # "halfspace": on its own side of the plane between its own plan in force and the
     # neighbour's, at every sample, with half the requirement (consistent when both ends
@@ -218,7 +222,7 @@ class PlannerConfig:
         if not (self.halfspace_window_s > 0):      # inf allowed: the whole horizon
             raise ValueError(f"halfspace_window_s: must be > 0, got {self.halfspace_window_s!r}")
         for name in ("max_wall_time_s", "tol", "separation_speed_m_s",
-                     "edge_shrink_speed_m_s"):
+                     "edge_shrink_speed_m_s", "edge_penalty_per_m2"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
@@ -578,7 +582,8 @@ class _Built:
         return self.solvers[warm]
 
 
-def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of) -> _Built:
+def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of,
+            penalty_of=None) -> _Built:
     """Assemble the lifted NLP.
 
     ``assemble(list of sample tuples) -> (information matrices, inequalities)`` builds the
@@ -588,6 +593,7 @@ def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of
     entries become decision variables tied by equality constraints, so no Hessian term
     couples all samples with the final pose.  ``assemble`` is called on the multiple-shooting
     samples for the NLP and on the single-shooting ones for evaluation and initial values.
+    ``penalty_of(sample tuples)``, if given, is added to the (scaled, minimized) objective.
     """
     p_vec = par.vector()
     samples_m = [s.multiple for s in shootings]
@@ -604,7 +610,10 @@ def _lifted(par: _Params, c, shootings: Sequence[_Shooting], assemble, metric_of
     x = ca.vertcat(c, *[s.variables for s in shootings], *lifted_vars)
     ineq_vec = ca.vertcat(*ineq)
     g = ca.vertcat(ineq_vec, *[s.residuals for s in shootings], *ties)
-    nlp = {"x": x, "p": p_vec, "f": -metric_of(lifted_infos, samples_m) / scale, "g": g}
+    f = -metric_of(lifted_infos, samples_m) / scale
+    if penalty_of is not None:
+        f = f + penalty_of(samples_m)
+    nlp = {"x": x, "p": p_vec, "f": f, "g": g}
     samples_s = [s.single for s in shootings]
     infos_single, ineq_single = assemble(samples_s)
     init = ca.vertcat(*[s.initial for s in shootings],
@@ -666,7 +675,8 @@ def _build_local(cfg: PlannerConfig, role: Role, n_slots: int, objective: Object
     inside = par.add("hs_inside", cfg.n_samples) if cfg.collision_rule == "halfspace" else None
     for k in range(n_slots):
         slot = {"active": par.add(f"active{k}", 1), "inv_noise": par.add(f"inv_noise{k}", 1),
-                "clear": par.add(f"clear{k}", 1), "pos": par.add(f"pos{k}", cfg.n_samples, 3)}
+                "clear": par.add(f"clear{k}", 1), "pos": par.add(f"pos{k}", cfg.n_samples, 3),
+                "edge_w": par.add(f"edge_w{k}", 1)}
         if cfg.collision_rule == "halfspace":
             slot["halfspace"] = (par.add(f"normal{k}", cfg.n_samples, 3),
                                  par.add(f"dref{k}", cfg.n_samples, 1), inside)
@@ -705,7 +715,21 @@ def _build_local(cfg: PlannerConfig, role: Role, n_slots: int, objective: Object
             block = s["phi"].T @ (s["prior"] + info) @ s["phi"]
             total = total + s["active"] * _metric(block, objective, cfg.p)
         return total
-    return _lifted(par, c, [shooting], assemble, metric_of)
+
+    def penalty_of(samples):
+        return sum(s["edge_w"] * _edge_growth_penalty(samples[0][:3], pos, cfg)
+                   for s, pos in zip(slots, nbr_pos))
+    return _lifted(par, c, [shooting], assemble, metric_of, penalty_of)
+
+
+def _edge_growth_penalty(own_cols, nbr_cols, cfg):
+    """Mean over the samples after the present of ``max(0, d - max(keep_within, d0))^2``
+    (m^2): how far a tree edge grows beyond what it may (the elastic relaxation of
+    :meth:`LocalPlanner.solve`)."""
+    d_all = _distance(own_cols, nbr_cols)
+    cap = ca.fmax(cfg.keep_within_m, d_all[0])
+    excess = ca.fmax(0.0, d_all[1:] - cap)
+    return ca.sumsqr(excess) / excess.shape[0]
 
 
 @lru_cache(maxsize=8)
@@ -970,7 +994,7 @@ class LocalPlanner(_Solver):
                 if not (np.isfinite(clear) and clear >= 0):
                     raise ValueError(f"neighbours[{k}].clearance_m: must be finite and >= 0")
                 values.update({f"active{k}": 1.0, f"inv_noise{k}": inv_noise,
-                               f"clear{k}": clear, f"pos{k}": poses[:, :3]})
+                               f"clear{k}": clear, f"pos{k}": poses[:, :3], f"edge_w{k}": 0.0})
                 d0 = float(np.linalg.norm(poses[0, :3] - pose0[:3]))
                 lb = cfg.collision_lower_bounds(d0, clear, horizon_s)
                 if halfspace:
@@ -986,7 +1010,7 @@ class LocalPlanner(_Solver):
                                    f"prior{k}": prior_j})
             else:
                 values.update({f"active{k}": 0.0, f"inv_noise{k}": 0.0, f"clear{k}": 0.0,
-                               f"pos{k}": far})
+                               f"pos{k}": far, f"edge_w{k}": 0.0})
                 if halfspace:
                     values.update({f"normal{k}": np.tile([1.0, 0.0, 0.0], (cfg.n_samples, 1)),
                                    f"dref{k}": np.zeros(cfg.n_samples)})
@@ -1012,7 +1036,8 @@ class LocalPlanner(_Solver):
         ``own_prior_info_z``: P~_i^-1 (followers).  ``initial``: initial guess (default:
         the current plan shifted to the new horizon, else a slow circle).  An infeasible
         problem with tree edges is retried (``relax_connectivity``) with each tree edge only
-        kept from growing, then, if that is infeasible too, without tree edges; the result's
+        kept from growing, then, if that is infeasible too, with the tree edges elastic (their
+        growth penalized, ``edge_penalty_per_m2``, instead of forbidden); the result's
         message says which.  A failed solve keeps the plan in force unless it is unsafe
         (:meth:`_kept_plan_unsafe`): then the plan becomes zero inputs (braking).
         ``own_plan``: the plan in force as the neighbours know it (:meth:`parameters`).
@@ -1028,15 +1053,18 @@ class LocalPlanner(_Solver):
             # connectivity is a performance constraint, collision a safety one: rather than
             # keep a plan that no longer fits the others', relax the tree edges and retry,
             # in two stages: first a long edge need no longer shrink (it still may not
-            # grow); only if that is infeasible too are the tree edges dropped.  Dropping
-            # them at once let a robot with two conflicting edges fly off (docs/results.md)
-            for stage, relaxed in (("tree edges may not grow", self._not_growing(lbg, values,
-                                                                                 neighbours)),
-                                   ("tree edges dropped", self._without_tree_edges(
-                                       lbg, len(neighbours)))):
+            # grow); only if that is infeasible too do the tree edges become elastic: each
+            # may grow, at a cost.  Dropping them at once let a robot with two conflicting
+            # edges fly off, and a leader with six let five robots lose it (docs/results.md)
+            elastic = {**values, **{f"edge_w{k}": self.cfg.edge_penalty_per_m2
+                                    for k, nb in enumerate(neighbours) if nb.tree_edge}}
+            for stage, relaxed, p_stage in (
+                    ("tree edges may not grow", self._not_growing(lbg, values, neighbours), p),
+                    ("tree edges elastic", self._without_tree_edges(lbg, len(neighbours)),
+                     self._scaled(self.built, x0, elastic))):
                 if np.array_equal(relaxed, lbg):    # no edge longer than keep_within: the
                     continue                        # first stage is the same problem
-                retry, plans = self._run(self.built, x0, p, relaxed, t0_s, horizon_s, 1,
+                retry, plans = self._run(self.built, x0, p_stage, relaxed, t0_s, horizon_s, 1,
                                          self.current, False)
                 result = replace(retry, message=f"connectivity relaxed ({stage}); {retry.message}",
                                  solve_time_s=result.solve_time_s + retry.solve_time_s,

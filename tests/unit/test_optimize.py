@@ -430,6 +430,40 @@ def test_conflicting_long_edges_are_relaxed_to_not_growing_before_being_dropped(
         assert d.max() <= 6.5 + 1e-3, (nb.vehicle_id, d.max())
 
 
+def test_edges_that_cannot_all_be_kept_become_elastic_not_dropped():
+    """Two tree neighbours 4 m away on either side, flying apart at 1 m/s: no motion keeps
+    both edges from growing beyond keep_within (5 m), so even the first relaxation is
+    infeasible.  The edges then become elastic (their growth penalized, not forbidden): the
+    robot stays between them, each edge growing only as fast as the pair separates.
+    (Dropping them let a leader with six tree edges fly off from five robots, Table III.)
+    Bound: off the midpoint by delta, the penalty (weight W = 10 per m^2, on the mean square
+    over the samples, 3/4 of which are stretched, on both edges) grows by 2 x 3/4 W delta^2
+    = 15 delta^2, while the metric term is scaled to ~1 at the initial guess; a gain of
+    at most ~2 gives delta < 0.4 m: both edges within 4 + t + 0.5 m at every sample."""
+    q, plans = scenario(3)
+    nbrs, priors = follower_problem(q, plans)
+    horizon = 4.0
+    pose = np.array([0.0, 0.0, 0.0, 0.0])
+    away = [InputSpline(0.0, horizon, np.vstack([np.full(CFG.n_ctrl, sign), np.zeros((3, CFG.n_ctrl))]))
+            for sign in (1.0, -1.0)]
+    sides = [op.NeighbourInfo(0, np.array([4.0, 0.0, 0.0, 0.0]), away[0], nbrs[0].inv_noise, True),
+             op.NeighbourInfo(2, np.array([-4.0, 0.0, 0.0, 0.0]), away[1], nbrs[0].inv_noise, True)]
+    planner = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2)
+    res = planner.solve(0.0, horizon, pose, priors[1], sides, warm=False)
+    assert res.status.converged, res.message
+    assert "connectivity relaxed (tree edges elastic)" in res.message
+    own = op.predict_poses(pose, res.plan, 0.0, horizon, CFG.n_steps)[1:, :3]
+    t_s = 0.5 * horizon / CFG.n_steps * np.arange(1, CFG.n_samples)
+    for nb in sides:
+        theirs = op.predict_poses(nb.pose0, nb.plan, 0.0, horizon, CFG.n_steps)[1:, :3]
+        d = np.linalg.norm(own - theirs, axis=1)
+        assert np.all(d <= 4.0 + t_s + 0.5), (nb.vehicle_id, np.max(d - 4.0 - t_s))
+    # with one of them the problem is feasible: no relaxation
+    alone = op.LocalPlanner(CFG, op.Role.FOLLOWER, 2).solve(0.0, horizon, pose, priors[1],
+                                                            sides[:1], warm=False)
+    assert "relaxed" not in alone.message
+
+
 def test_kept_plan_that_stretches_a_tree_edge_is_replaced_by_braking():
     """A failed solve keeps the plan in force only if that plan keeps each tree edge within
     max(keep_within, its length now): a plan flying away from its tree parent (the Table III
