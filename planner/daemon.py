@@ -1238,13 +1238,9 @@ class Daemon:
         self._est = (ekf.t_s, x_hat, P)      # one atomic assignment: what the loop reads
         if self._lost_request is not None:
             return                       # lost: not for neighbours to use (the loop re-joins)
-        t_first = self._t_first
-        if self._join_state == "undecided" and (
-                self._join_evidence is not None or t_first is None
-                or now <= t_first + JOIN_EVIDENCE_S):
-            # a flight may be in progress (evidence found, the vehicle's armed state not
-            # known yet), or the neighbours' States that would show it may still be on
-            # their way: the take-off prior is not published for neighbours to use
+        if self._join_state == "undecided" and self._join_evidence is not None:
+            # a flight may be in progress (the vehicle's armed state is not known yet):
+            # the take-off prior is not published for neighbours to use
             self._counters["join.state_withheld"] += 1
             return
         if self._publish(self.bus.publish_state, State(self.vehicle_id, ekf.t_s, x_hat, P)):

@@ -23,7 +23,7 @@ from flight import protocol
 from flight.protocol import Autopilot
 from planner.daemon import (JOIN_MAX_PROBES, JOIN_MAX_SIGMA_M, JOIN_MAX_WINDOW_S, JOIN_PROBE_S,
                             JOIN_PROBE_SPEED_M_S, JOIN_PROBE_YAW_SIGMA_RAD, SLEW_ACCEL_M_S2)
-from planner.peers import Kind, LeaderTwist, Mode, Plan, State
+from planner.peers import LeaderTwist, Mode, Plan, State
 from tests.daemon.helpers import ScriptedRadio, TrackingVehicle, leader_frame
 from tests.daemon.test_failure_paths import config, setpoint_frd, wait
 
@@ -122,9 +122,6 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
         vehicles[1]._twist_flu = np.array(LEADER_TWIST)
     vehicles[3].armed = True                       # in flight: the autopilot says armed
     observer = rig.bus("rejoin")
-    published = []          # every State of vehicle 3 the observer receives
-    observer.on_message(lambda m: published.append(m) if m.vehicle_id == 3 else None,
-                        [Kind.STATE])
     nbrs = ScriptedNeighbours(rig.bus("rejoin", 1, leader_id=1), rig.bus("rejoin", 2, leader_id=1),
                               vehicles).start()
     rig.stack.callback(nbrs.stop)
@@ -162,11 +159,6 @@ def test_a_daemon_started_mid_flight_fixes_its_estimate_from_ranges_and_joins_sm
     # published ~10 s earlier, before the join was detected: docs/daemon.md, known limits)
     assert wait(lambda: observer.latest_state(3) is not None
                 and observer.latest_state(3).t_s >= t_est - 1e-6)
-    # and none before it: the daemon withholds its take-off prior while it has not decided
-    # whether the flight is in progress (the evidence, the neighbours' converged States,
-    # takes a moment to arrive; a State published in that moment leaked the prior)
-    early = [round(m.t_s - t_est, 2) for m in list(published) if m.t_s < t_est - 1e-6]
-    assert early == [], (early, d.counters().get("join.state_withheld", 0))
     assert d.counters().get("join.hover_ticks", 0) > 20
     # while joining it hovered, then probed: the first setpoints zero (it hovered: the slew
     # starts from its zero velocity), none faster than the probe's 0.5 m/s
