@@ -169,12 +169,18 @@ def test_a_killed_neighbour_is_dropped_in_time_and_the_others_keep_planning(kill
         status = faults["daemon_status"][vid]
         t_drop = _drop_time(status, 3, t_kill)
         assert lo <= t_drop <= hi, (vid, t_drop, status)
-        # ... and keeps planning: in RUNNING / DEGRADED until the shutdown, plans after the drop
-        assert all(e[1] in ("running", "degraded") for e in status
+        # ... and keeps planning: in RUNNING / DEGRADED until the shutdown, plans after the
+        # drop; BRAKING only if its range guard tripped (the two survivors coming within
+        # the guard's distance is flight, not the fault: a numerically different solve,
+        # session 11, took this seed's pair to 1.87 m and braked them at 6 s)
+        braked = faults["daemons"][vid]["counters"].get("guard.trips", 0) > 0
+        allowed = ("running", "degraded", "braking") if braked else ("running", "degraded")
+        assert all(e[1] in allowed for e in status
                    if 0.5 <= e[0] < js["config"]["duration_s"] - TS), status
         plans = faults["faults"][0]["plans_after_start"][vid]
         assert plans >= 3, plans       # replan every 1 s over the 5 s left (the last ~1 s final)
     assert faults["faults"][0]["plans_after_start"]["3"] == 0
+    assert js["record"]["min_distance_m"] >= YL_M
     # the killed vehicle's autopilot is not left on the last command
     _assert_hold_after_last_setpoint(faults, rec, 3, t_kill)
     assert faults["offboard_losses_in_mission"]["3"] == 1
