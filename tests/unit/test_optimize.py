@@ -551,3 +551,11 @@ def test_halfspace_rule_keeps_pairs_apart_when_both_replan_at_once():
         bound = np.minimum(CFG.collision_m + clear,
                            d0 + CFG.separation_speed_m_s * t - CFG.max_closing_speed_m_s * h / 4)
         assert np.all(d >= bound - 1e-3), (seed, float(np.min(d - bound)))
+
+
+def test_prepare_builds_both_ipopt_instances_before_the_first_solve():
+    # a shape no other test builds (the problems are cached per configuration and shape)
+    planner = op.LocalPlanner(replace(CFG, n_steps=7), op.Role.FOLLOWER, 3)
+    assert planner.built.solvers == {}
+    planner.prepare()
+    assert set(planner.built.solvers) == {False, True}
