@@ -174,6 +174,12 @@ class PlanningSection:
     d_up_m: float = D_UP_M             # paper Du = 7 m
     collision_m: float = 1.0           # yl
     keep_within_m: float = D_LOW_M
+    # a pair found closer than yl separates at this speed; a tree edge found longer than
+    # keep_within_m shrinks at this one; an edge that cannot be kept at all costs this
+    # much per m^2 of growth (docs/math.md, "Connectivity"; defaults: PlannerConfig's)
+    separation_speed_m_s: float = PlannerConfig.separation_speed_m_s
+    edge_shrink_speed_m_s: float = PlannerConfig.edge_shrink_speed_m_s
+    edge_penalty_per_m2: float = PlannerConfig.edge_penalty_per_m2
     # "distance" (the paper's rule) or "halfspace": consistent when neighbours re-plan at
     # once (Jacobi), over the next T_r + solve deadline (planner.optimize.PlannerConfig,
     # docs/math.md); not the default: in one SITL run (tests/system/test_faults_clock.py)
@@ -206,6 +212,8 @@ class PlanningSection:
         if not self.collision_m < self.keep_within_m <= self.d_up_m:
             raise _fail("planner.keep_within_m",
                         "need planner.collision_m < keep_within_m <= planner.d_up_m")
+        for name in ("separation_speed_m_s", "edge_shrink_speed_m_s", "edge_penalty_per_m2"):
+            _number(f"planner.{name}", getattr(self, name), lo=0.0, lo_open=True)
         _choice("planner.collision_rule", self.collision_rule, COLLISION_RULES)
         _choice("planner.horizon_mode", self.horizon_mode, ("receding", "fixed_tf"))
         _number("planner.horizon_s", self.horizon_s, lo=0.0, lo_open=True, hi=600.0)
@@ -227,6 +235,9 @@ class PlanningSection:
                              d_up_m=self.d_up_m, collision_m=self.collision_m,
                              keep_within_m=self.keep_within_m,
                              collision_rule=self.collision_rule,
+                             separation_speed_m_s=self.separation_speed_m_s,
+                             edge_shrink_speed_m_s=self.edge_shrink_speed_m_s,
+                             edge_penalty_per_m2=self.edge_penalty_per_m2,
                              halfspace_window_s=self.replan_period_s + self.deadline_s,
                              max_wall_time_s=self.max_solve_s)
 

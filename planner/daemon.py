@@ -434,6 +434,7 @@ class Daemon:
         self._engagement_ok = False
         # joining a flight in progress: "undecided" until the first ticks say (followers)
         self._join_state = "normal" if self.is_leader else "undecided"
+        self._undecided_slew = False    # the limiter engaged while undecided (_join_decide)
         self._lost_request: str | None = None     # set by the EKF: re-join (the loop acts)
         self._consistency = InnovationMonitor()   # range innovations vs the covariance
         self._nis_median = math.nan
@@ -948,7 +949,7 @@ class Daemon:
         self._promote_pending(now)
         self._guard_step(now)
         if tel.link_alive and neighbours and now >= self._next_replan_s and not self._plan_is_final \
-                and self._join_state != "joining":
+                and self._join_state != "joining" and not self._undecided_blind(nbr_states):
             self._submit_solve(now, nbr_states, neighbours)
         self._command(now, tel, bool(neighbours))
         self._health = self._compute_health(now, tel, bool(neighbours), clock_ok)
@@ -1286,6 +1287,24 @@ class Daemon:
         return not (self._stream_stopped_by_us or self._control_lost)
 
     # -- joining a flight in progress
+    def _undecided_blind(self, nbr_states: dict[int, State]) -> bool:
+        """Undecided, and no other follower's State yet (in a swarm that has others): no
+        solve (its plan would be flown from the take-off prior if the evidence of a flight
+        in progress, a converged neighbour State, is still on its way).  A CI run's
+        restarted daemon had the leader's twist at its first live tick and planned; the
+        other follower's converged State came a few ticks later (tests/system/test_restart.py).
+        At a normal start the others' States (at P0) are there within a tick or two."""
+        if self._join_state != "undecided":
+            return False
+        others = [v for v in self.config.swarm.vehicle_ids
+                  if v not in (self.vehicle_id, self.config.swarm.leader_id)]
+        if not others:
+            return False
+        if not any(j in others for j in nbr_states):
+            self._counters["join.undecided_no_state_ticks"] += 1
+            return True
+        return False
+
     def _join_decide(self, now: float, tel: VehicleTelemetry) -> None:
         """Is this follower joining a flight in progress (docs/daemon.md, "Restart and
         rejoin")?  Yes if its vehicle reports armed and either a neighbour's State within
@@ -1315,11 +1334,24 @@ class Daemon:
         if tel.armed and self._join_evidence is not None:
             self._join_state = "joining"
             self._counters["join.started"] += 1
-            # the first setpoints continue from what the vehicle does now
-            self._slew.engage(self._own_twist(tel), now, hold=True)
+            # the setpoints continue from what the vehicle does now (or from the ramp to
+            # the hover begun while undecided) and go to the hover
+            if self._undecided_slew:
+                self._undecided_slew = False
+                self._slew.hold()
+            else:
+                self._slew.engage(self._own_twist(tel), now, hold=True)
             log.warning("joining a flight in progress (vehicle armed; %s): hovering while the "
                         "estimate is fixed from ranges", self._join_evidence)
             return
+        if tel.armed and not self._slew.active:
+            # the vehicle is flying, perhaps a flight in progress this daemon joins late:
+            # until it flies a plan, its hover command continues from what the vehicle
+            # does now (a restarted daemon's vehicle is decelerating in its autopilot's
+            # HOLD); dropped when a plan is flown at a normal start (_command)
+            self._undecided_slew = True
+            self._counters["join.undecided_slew"] += 1
+            self._slew.engage(self._own_twist(tel), now, hold=True)
         if now > t_first + 2.0 * t_r + self.config.daemon.status_period_s:
             self._join_state = "normal"
 
@@ -1333,6 +1365,7 @@ class Daemon:
         self._join_state = "joining"
         self._join_win = None
         self._join_probe_t0 = None
+        self._undecided_slew = False
         self._slew.engage(self._own_twist(tel), now, hold=True)
         log.warning("estimate lost (%s): hovering while it is fixed from ranges again", reason)
 
@@ -1921,11 +1954,18 @@ class Daemon:
                 self._counters["join.hover_ticks"] += 1
                 self._send(zero, now, slew=not self._guard_brake)
             return
+        if self._undecided_slew and self._join_state != "joining" and self.plan is not None:
+            # a normal start after all (no evidence of a flight in progress): the plan is
+            # flown as at any start, the ramp begun while undecided is dropped
+            self._undecided_slew = False
+            self._slew.disengage()
         if self._clock_stuck:
             # no time has passed that we can tell: no plan can be evaluated for it (the
-            # vehicle would fly its last velocity blind), so zero velocity until it does
+            # vehicle would fly its last velocity blind), so zero velocity until it does:
+            # a brake, not rate-limited (a limiter's step over no time is no step at all:
+            # it would hold the last command)
             self._mode = Mode.BRAKING
-            self._send(zero, now)
+            self._send(zero, now, slew=False)
             return
         if self.plan_valid(now):
             self._expired_since = None

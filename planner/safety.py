@@ -288,6 +288,14 @@ class SlewLimiter:
     def clear_hold(self) -> None:
         self._hold = False
 
+    def hold(self) -> None:
+        """Do not release until :meth:`clear_hold` (the command continues where it is)."""
+        self._hold = True
+
+    def disengage(self) -> None:
+        """Stop limiting now: the next command goes out as given."""
+        self._u, self._t, self._hold = None, None, False
+
     def follow(self, u: np.ndarray, now_s: float) -> None:
         """A command sent unlimited (a brake, a clipped axis): the limiter continues from it."""
         if self._u is not None:

@@ -53,7 +53,8 @@ from flight.protocol import mavlink2
 from flight.tlog import TlogWriter
 from planner.daemon import LOCKSTEP_NAMED_LOST_S
 from planner.model import leader_frame_state, rigidity_eigenvalue, rot_z, wrap_angle
-from planner.peers import Kind, PeerBus, Plan, State, Status, TickAck, zenoh_config
+from planner.peers import (SIMULATOR_QOS, Kind, PeerBus, Plan, State, Status, TickAck,
+                           zenoh_config)
 from sim.autopilot import AutopilotConfig, FlightMode, LandedState
 from sim.clock import ClockPublisher, Pacer, TickBarrier
 from sim.experiment import P0_DIAG, initial_configurations, markdown_table, summarize
@@ -730,7 +731,7 @@ class SitlRun:
                 else:
                     s.close()
         hub = f"tcp/127.0.0.1:{_free_tcp_port()}"
-        self.bus = PeerBus(self.swarm, None, leader_id=1,
+        self.bus = PeerBus(self.swarm, None, leader_id=1, qos=SIMULATOR_QOS,
                            kinds=[Kind.STATE, Kind.PLAN, Kind.STATUS, Kind.TWIST, Kind.TICK])
         self.barrier = TickBarrier(self.ids)
         self._status_file = open(self.out / "statuses.jsonl", "w")

@@ -57,7 +57,7 @@ whose ``seq`` (state/twist/status/range: ``t_s``, range per (measurer, peer); cl
 receiver's call: ``is_fresh(msg, clock.now_s(), max_age_s)``.
 """
 
-from planner.peers.bus import DEFAULT_QOS, LEADER_ID, Inbox, KindQoS, PeerBus
+from planner.peers.bus import DEFAULT_QOS, LEADER_ID, SIMULATOR_QOS, Inbox, KindQoS, PeerBus
 from planner.peers.config import ConfigError, validate_endpoint, zenoh_config
 from planner.peers.keys import SwarmKeys, validate_swarm_name
 from planner.peers.wire import (DEFAULT_LIMITS, MAX_PAYLOAD_BYTES, SCHEMA_VERSION, Clock, Health,
@@ -66,7 +66,7 @@ from planner.peers.wire import (DEFAULT_LIMITS, MAX_PAYLOAD_BYTES, SCHEMA_VERSIO
                                 message_time_s, plan_size_bytes)
 
 __all__ = [
-    "DEFAULT_QOS", "LEADER_ID", "Inbox", "KindQoS", "PeerBus",
+    "DEFAULT_QOS", "LEADER_ID", "SIMULATOR_QOS", "Inbox", "KindQoS", "PeerBus",
     "ConfigError", "validate_endpoint", "zenoh_config",
     "SwarmKeys", "validate_swarm_name",
     "DEFAULT_LIMITS", "MAX_PAYLOAD_BYTES", "SCHEMA_VERSION", "Clock", "Health", "Kind",

@@ -62,6 +62,14 @@ DEFAULT_QOS: Mapping[Kind, KindQoS] = {
     Kind.STATUS: KindQoS(zenoh.CongestionControl.DROP, zenoh.Priority.DATA_LOW, False),
 }
 
+#: The simulator's bus (sim.runner): its radio's ranges go in the Clock's lane (REAL_TIME,
+#: express), so that a step's ranges, published before the step's Clock on the same
+#: session, arrive before it (one priority lane of a session is FIFO).  At DATA_HIGH the
+#: express Clock could overtake a batched range under load, and the daemon's EKF then
+#: refused it as too old: a seeded lockstep run differed from its twin by one range
+#: (``range.rejected.too_old`` 1, session 12; docs/sitl.md).
+SIMULATOR_QOS: Mapping[Kind, KindQoS] = {**DEFAULT_QOS, Kind.RANGE: DEFAULT_QOS[Kind.CLOCK]}
+
 
 def _sender_of(msg: Message) -> int:
     if isinstance(msg, Clock):

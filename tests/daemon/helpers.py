@@ -61,10 +61,14 @@ class TrackingVehicle(ScriptedVehicle):
     ODOMETRY: the telemetry is consistent with the true trajectory the radio measures.
     """
 
-    def __init__(self, system_id: int, pose0, **kw) -> None:
+    def __init__(self, system_id: int, pose0, twist0_flu=(0.0, 0.0, 0.0, 0.0), **kw) -> None:
         super().__init__(Autopilot.PX4, system_id=system_id, **kw)
         self._pose = np.asarray(pose0, dtype=float).copy()
-        self._twist_flu = np.zeros(4)
+        # flying at this body twist (FLU, yaw rate counter-clockwise) until commanded
+        self._twist_flu = np.asarray(twist0_flu, dtype=float).copy()
+        vx, vy, vz, w = self._twist_flu
+        self.vel_body_frd_m_s = (float(vx), float(-vy), float(-vz))
+        self.yawspeed_frd_rad_s = float(-w)
         self._plock = threading.Lock()
         self._t_last = time.time()
         self._phys = threading.Thread(target=self._physics, daemon=True)

@@ -37,6 +37,9 @@ objective = "trace"
 horizon_mode = "fixed_tf"
 horizon_s = 15.0
 replan_period_s = 2.0
+separation_speed_m_s = 0.4
+edge_shrink_speed_m_s = 0.75
+edge_penalty_per_m2 = 20
 [safety]
 after_hold = "hold"
 [vehicles.2]
@@ -50,6 +53,9 @@ x0 = [0, 3, 0, 0]
     assert cfg.swarm.index_of(5) == 2 and cfg.swarm.id_of(2) == 5
     assert cfg.estimation.r_m2 == 0.01
     assert cfg.planner.objective == "trace" and cfg.planner.horizon_mode == "fixed_tf"
+    pc = cfg.planner.planner_config()     # what the daemon's solver is built with
+    assert (pc.separation_speed_m_s, pc.edge_shrink_speed_m_s, pc.edge_penalty_per_m2) == \
+        (0.4, 0.75, 20.0)
     assert cfg.vehicle(2).mavlink == "udpin:127.0.0.1:14541"
     assert list(cfg.initial_estimate(5)) == [0, 3, 0, 0]
     with pytest.raises(Exception):
@@ -73,6 +79,9 @@ x0 = [0, 3, 0, 0]
     ({"planner": {"replan_period_s": 0}}, "planner.replan_period_s"),
     ({"planner": {"n_ctrl": 3}}, "planner.n_ctrl"),
     ({"planner": {"horizon_mode": "sliding"}}, "planner.horizon_mode"),
+    ({"planner": {"separation_speed_m_s": 0.0}}, "planner.separation_speed_m_s"),
+    ({"planner": {"edge_shrink_speed_m_s": -0.5}}, "planner.edge_shrink_speed_m_s"),
+    ({"planner": {"edge_penalty_per_m2": float("inf")}}, "planner.edge_penalty_per_m2"),
     ({"safety": {"after_hold": "land"}}, "safety.after_hold"),
     ({"safety": {"auto_engage": "yes"}}, "safety.auto_engage"),
     ({"safety": {"brake_s": -1}}, "safety.brake_s"),

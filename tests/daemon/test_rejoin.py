@@ -263,11 +263,17 @@ def test_a_daemon_started_with_its_swarm_does_not_take_the_start_for_a_flight_in
     braking plans within 0.6 s; their seq, read as one plan per T_r, dated its planning
     12 s back.  Here the neighbours start with the daemon: Plans seq 1, then 2..7 at 0.1 s
     intervals with the same start (braking plans), follower 2's State at P0 (a swarm's
-    start).  The vehicle is armed (SITL hands over in flight).  The daemon decides it is
-    not joining and plans."""
+    start).  The vehicle is armed (SITL hands over in flight) and flying forward at 0.4
+    m/s.  The daemon decides it is not joining and plans; until it has decided (it might
+    be joining), and after, its commands continue from the vehicle's velocity,
+    rate-limited (a CI run's restarted daemon flew a plan from its take-off prior as a
+    1.4 m/s step before it had seen the evidence of the flight in progress)."""
     cfg = config(swarm={"vehicle_ids": [1, 2, 3]},
                  vehicles={"2": {"x0": list(POSES[2])}, "3": {"x0": list(POSES[3])}})
-    vehicles = {i: rig.vehicle(TrackingVehicle(i, POSES[i])) for i in (1, 2, 3)}
+    v0 = 0.4
+    vehicles = {i: rig.vehicle(TrackingVehicle(i, POSES[i], twist0_flu=(v0, 0.0, 0.0, 0.0)
+                                               if i == 3 else (0.0, 0.0, 0.0, 0.0)))
+                for i in (1, 2, 3)}
     vehicles[3].armed = True
     bus1, bus2 = rig.bus("startjoin", 1, leader_id=1), rig.bus("startjoin", 2, leader_id=1)
     radio = ScriptedRadio(rig.bus("startjoin"), vehicles, seed=3).start()
@@ -297,3 +303,17 @@ def test_a_daemon_started_with_its_swarm_does_not_take_the_start_for_a_flight_in
     # decided within 2 T_r + a status period of its first tick; it then plans
     assert wait(lambda: d.counters().get("solve.accepted", 0) >= 1, 30.0), d.counters()
     assert d.counters().get("join.started", 0) == 0, d.counters()
+    assert d.counters().get("join.undecided_slew", 0) == 1, d.counters()
+    # the first command is the vehicle's velocity (FRD: forward 0.4), not a step to the
+    # hover: until a plan is flown it ramps down to the hover at SLEW_ACCEL.  (The stream
+    # opens with zeros before the first tick's command, as every start does; a vehicle
+    # that lost its setpoints is in its failsafe's HOLD, which does not fly them.)  The
+    # first non-zero setpoint is at most two stream periods (0.1 s) into the ramp
+    rx = list(vehicles[3].setpoints)
+    sps = np.array([setpoint_frd(s) for s in rx])
+    nz = int(np.argmax(np.any(sps != 0.0, axis=1)))
+    assert np.any(sps[nz] != 0.0), sps[:5]
+    assert abs(sps[nz, 0] - v0) <= SLEW_ACCEL_M_S2 * 0.1 + 1e-6 and np.all(sps[nz, 1:] == 0.0), \
+        sps[nz:nz + 3]
+    ramp = sps[nz:nz + 4, 0]                  # ramping down (the stream may repeat one)
+    assert np.all(np.diff(ramp) <= 1e-9) and ramp[-1] < ramp[0], sps[nz:nz + 4]

@@ -61,6 +61,21 @@ def test_it_releases_within_one_step_of_a_held_target_and_not_while_held():
     assert out.released and not sl.active and np.allclose(out.u, target)
 
 
+def test_a_hold_set_mid_ramp_keeps_the_ramp_and_disengage_lets_the_next_command_through():
+    sl = limiter()
+    sl.engage(np.array([0.4, 0.0, 0.0, 0.0]), 0.0)       # not held
+    out = sl.step(np.zeros(4), TS, release=True)
+    assert np.allclose(out.u, [0.35, 0, 0, 0]) and sl.active
+    sl.hold()                                            # the ramp goes on, from 0.35
+    for k in range(2, 12):
+        out = sl.step(np.zeros(4), k * TS, release=True)
+    assert np.allclose(out.u, 0.0) and sl.active         # held: reached, not released
+    sl.disengage()
+    assert not sl.active
+    out = sl.step(np.array([1.0, 0.0, 0.0, 0.0]), 12 * TS, release=False)
+    assert not out.limited and np.allclose(out.u, [1.0, 0, 0, 0])
+
+
 def test_a_brake_is_followed_not_delayed():
     sl = limiter()
     sl.engage(np.array([0.8, 0.0, 0.0, 0.0]), 0.0)
