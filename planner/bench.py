@@ -358,6 +358,28 @@ def _solve_summary(records: list) -> dict:
                                                       for r in ok])) if ok else float("nan")}
 
 
+def _vs_converged(cfg: PlannerConfig, n_nb: int, state, sc: Scenario, res) -> float:
+    """Metric of a warm re-solve's plan over that of the same re-solve (same plan in force,
+    same multipliers) run to IPOPT's full tolerance: what stopping warm re-solves at the
+    acceptable level (``PlannerConfig.warm_acceptable_tol``) gives away.  NaN if either
+    solve did not converge."""
+    full = replace(cfg, warm_acceptable_tol=10 * cfg.tol, warm_acceptable_iter=5)
+    ref = LocalPlanner(full, Role.FOLLOWER, n_nb, Objective.SAME)
+    ref.current, ref._lam = state
+    out = ref.solve(*sc.solve_args(), warm=True)
+    if not (res.status.converged and out.status.converged):
+        return float("nan")
+    return float(res.objective / out.objective)
+
+
+def _ratio_summary(ratios: list) -> dict:
+    r = np.asarray([x for x in ratios if np.isfinite(x)])
+    if not r.size:
+        return {"runs": 0}
+    return {"runs": int(r.size), "median": float(np.median(r)), "min": float(r.min()),
+            "max": float(r.max())}
+
+
 def _prime_local(sc: Scenario, n_nb: int) -> float:
     """Build the problem and both IPOPT instances (untimed in the solves); returns seconds."""
     t0 = time.perf_counter()
@@ -377,7 +399,7 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
         capped_cfg = replace(scenarios[0].cfg, max_wall_time_s=PlannerConfig().max_wall_time_s)
         if with_local:
             _build_local(capped_cfg, Role.FOLLOWER, n_nb, Objective.SAME).solver(capped_cfg, False)
-        cold_zero, cold_rand, warm, capped = [], [], [], []
+        cold_zero, cold_rand, warm, capped, warm_vs_converged = [], [], [], [], []
         if with_local or with_baseline:
             for sc, guess in zip(scenarios, guesses):
                 lp = LocalPlanner(sc.cfg, Role.FOLLOWER, n_nb, Objective.SAME)
@@ -390,7 +412,9 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                     if plan is None:
                         break
                     cur = cur.advanced(plan)
+                    state = (lp.current, lp._lam)
                     warm.append(_timed(lp.solve, *cur.solve_args(), warm=True))
+                    warm_vs_converged.append(_vs_converged(sc.cfg, n_nb, state, cur, warm[-1][0]))
                     plan = lp.current
                 lz = LocalPlanner(sc.cfg, Role.FOLLOWER, n_nb, Objective.SAME)
                 cold_zero.append(_timed(lz.solve, *sc.solve_args(), warm=False))
@@ -409,6 +433,7 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                 "build_s": build_s, "wall_cap_s": wall_cap_s,
                 "cold_zero": _solve_summary(cold_zero), "cold_random": _solve_summary(cold_rand),
                 "warm": _solve_summary(warm),
+                "warm_vs_converged": _ratio_summary(warm_vs_converged),
                 "default_cap_cold": {
                     "status": dict(Counter(st for st, _ in capped)),
                     "metric_vs_uncapped_median": float(np.nanmedian([r for _, r in capped]))
@@ -657,7 +682,17 @@ def markdown(report: dict) -> str:
                 + ", ".join(f"{r['neighbours']} nbrs {_status_str(r['default_cap_cold']['status'])}"
                             f" (metric of the plans taken / uncapped, median "
                             f"{r['default_cap_cold']['metric_vs_uncapped_median']:.2f})"
-                            for r in report["local"] if "default_cap_cold" in r) + ".", ""]
+                            for r in report["local"] if "default_cap_cold" in r) + "."]
+        vs = [r for r in report["local"] if r.get("warm_vs_converged", {}).get("runs")]
+        if vs:
+            out.append("Warm re-solves stop at IPOPT's acceptable level (warm_acceptable_tol "
+                       f"{report['settings']['warm_acceptable_tol']:g}); their plans' metric "
+                       "over the same re-solves run to the full tolerance: "
+                       + ", ".join(f"{r['neighbours']} nbrs median "
+                                   f"{r['warm_vs_converged']['median']:.4f} (min "
+                                   f"{r['warm_vs_converged']['min']:.4f}, "
+                                   f"{r['warm_vs_converged']['runs']} runs)" for r in vs) + ".")
+        out.append("")
     split_rows = [(f"{r['neighbours']} nbrs, {label}", r[key])
                   for r in report.get("local", [])
                   for key, label in (("cold_random", "cold, random guess"), ("warm", "warm re-solve"))]
@@ -756,6 +791,8 @@ def run(sections=SECTIONS, repeats: int = 10, quick: bool = False, seed: int = 0
         "noise_intensity_m2s": {"3": noise_intensity(3), "8": noise_intensity(8)},
         "n_ctrl": {"3": _team_settings(3)[0], "8": _team_settings(8)[0]},
         "n_steps": PlannerConfig().n_steps, "advance_s": ADVANCE_S, "warm_chain": WARM_CHAIN,
+        "warm_acceptable_tol": PlannerConfig().warm_acceptable_tol,
+        "warm_acceptable_iter": PlannerConfig().warm_acceptable_iter,
         "summary": (f"seed {seed}, {repeats} repeats{' (quick)' if quick else ''}; tf = {TF_S:g} s, "
                     f"Ts = {TS_S} s, P0 = diag(0.4, 0.4, 0.4, 0.3), R = r Ts with r = 0.3 Ts "
                     f"(3 robots, N = 6) / 0.1 Ts (8 robots, N = 8), K = {PlannerConfig().n_steps} "

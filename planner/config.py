@@ -180,6 +180,9 @@ class PlanningSection:
     separation_speed_m_s: float = PlannerConfig.separation_speed_m_s
     edge_shrink_speed_m_s: float = PlannerConfig.edge_shrink_speed_m_s
     edge_penalty_per_m2: float = PlannerConfig.edge_penalty_per_m2
+    # replans (warm-started) stop at IPOPT's acceptable level with this scaled KKT error;
+    # the full tolerance is PlannerConfig.tol (docs/performance.md, session 13)
+    warm_acceptable_tol: float = PlannerConfig.warm_acceptable_tol
     # "distance" (the paper's rule) or "halfspace": consistent when neighbours re-plan at
     # once (Jacobi), over the next T_r + solve deadline (planner.optimize.PlannerConfig,
     # docs/math.md); not the default: in one SITL run (tests/system/test_faults_clock.py)
@@ -214,6 +217,8 @@ class PlanningSection:
                         "need planner.collision_m < keep_within_m <= planner.d_up_m")
         for name in ("separation_speed_m_s", "edge_shrink_speed_m_s", "edge_penalty_per_m2"):
             _number(f"planner.{name}", getattr(self, name), lo=0.0, lo_open=True)
+        _number("planner.warm_acceptable_tol", self.warm_acceptable_tol, lo=PlannerConfig.tol,
+                hi=1.0)
         _choice("planner.collision_rule", self.collision_rule, COLLISION_RULES)
         _choice("planner.horizon_mode", self.horizon_mode, ("receding", "fixed_tf"))
         _number("planner.horizon_s", self.horizon_s, lo=0.0, lo_open=True, hi=600.0)
@@ -238,6 +243,7 @@ class PlanningSection:
                              separation_speed_m_s=self.separation_speed_m_s,
                              edge_shrink_speed_m_s=self.edge_shrink_speed_m_s,
                              edge_penalty_per_m2=self.edge_penalty_per_m2,
+                             warm_acceptable_tol=self.warm_acceptable_tol,
                              halfspace_window_s=self.replan_period_s + self.deadline_s,
                              max_wall_time_s=self.max_solve_s)
 

@@ -201,6 +201,13 @@ class PlannerConfig:
     relax_connectivity: bool = True   # on an infeasible solve, retry with relaxed tree edges
     max_iter: int = 200
     tol: float = 1e-4
+    # warm-started re-solves (the receding-horizon replans) stop at the first iterate at
+    # IPOPT's acceptable level: scaled KKT error <= warm_acceptable_tol and every row within
+    # ACCEPTABLE_VIOLATION_M, for warm_acceptable_iter consecutive iterates.  Their
+    # iterations after it change the metric by < 1e-3 (relative) while IPOPT drives a nearly
+    # flat objective to tol: half the time of a warm solve (docs/performance.md, session 13)
+    warm_acceptable_tol: float = 1e-2
+    warm_acceptable_iter: int = 1
 
     def __post_init__(self) -> None:
         SensingRange(self.d_low_m, self.d_up_m)
@@ -221,13 +228,18 @@ class PlannerConfig:
                              f"got {self.central_hessian!r}")
         if not (self.halfspace_window_s > 0):      # inf allowed: the whole horizon
             raise ValueError(f"halfspace_window_s: must be > 0, got {self.halfspace_window_s!r}")
-        for name in ("max_wall_time_s", "tol", "separation_speed_m_s",
+        for name in ("max_wall_time_s", "tol", "warm_acceptable_tol", "separation_speed_m_s",
                      "edge_shrink_speed_m_s", "edge_penalty_per_m2"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
-        if int(self.max_iter) != self.max_iter or self.max_iter < 1:
-            raise ValueError(f"max_iter: must be a positive integer, got {self.max_iter!r}")
+        for name in ("max_iter", "warm_acceptable_iter"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+        if self.warm_acceptable_tol < self.tol:
+            raise ValueError(f"warm_acceptable_tol: must be >= tol ({self.tol!r}), "
+                             f"got {self.warm_acceptable_tol!r}")
 
     @property
     def n_samples(self) -> int:
@@ -304,6 +316,10 @@ class PlanResult:
     #: iterations whose KKT matrix IPOPT had to regularize (its inertia correction: a
     #: non-convex step, solved again with a shifted Hessian)
     regularized_iterations: int = 0
+    #: how far the solver's last iterate misses its worst inequality row (collision or
+    #: connectivity, m, re-evaluated on the poses the control points give; 0 if it meets
+    #: them all, nan if unknown)
+    max_violation_m: float = float("nan")
 
 
 _EVAL_KINDS = ("f", "grad_f", "g", "jac_g", "hess_l")
@@ -468,6 +484,7 @@ def _ipopt_options(cfg: PlannerConfig, warm: bool, hessian: str = "exact") -> di
         "ipopt.tol": cfg.tol,
         "ipopt.acceptable_tol": 10 * cfg.tol,
         "ipopt.acceptable_iter": 5,
+        "ipopt.acceptable_constr_viol_tol": ACCEPTABLE_VIOLATION_M,
         "ipopt.max_iter": int(cfg.max_iter),
         "ipopt.max_wall_time": float(cfg.max_wall_time_s),
         "ipopt.mu_strategy": "adaptive",
@@ -475,6 +492,13 @@ def _ipopt_options(cfg: PlannerConfig, warm: bool, hessian: str = "exact") -> di
         # AMD ordering: 3.5x less CPU than MUMPS's default on the centralized problem
         # (docs/performance.md), no change on the local ones
         "ipopt.mumps_pivot_order": 0,
+        # enter the restoration phase early while the iterates stay infeasible: an
+        # infeasible problem (conflicting tree edges) is then reported as infeasible, which
+        # starts the relaxations of LocalPlanner.solve, instead of ending at the iteration
+        # limit, which on some machines' floating point it did (47 iterations against 200
+        # on the conflicting-edges test); no change on feasible problems (cg-planner bench:
+        # the same iterations)
+        "ipopt.expect_infeasible_problem": "yes",
     }
     if hessian == "limited-memory":
         opts["ipopt.hessian_approximation"] = "limited-memory"
@@ -482,7 +506,9 @@ def _ipopt_options(cfg: PlannerConfig, warm: bool, hessian: str = "exact") -> di
         opts.update({"ipopt.warm_start_init_point": "yes",
                      "ipopt.warm_start_bound_push": 1e-6,
                      "ipopt.warm_start_mult_bound_push": 1e-6,
-                     "ipopt.mu_init": 1e-4})
+                     "ipopt.mu_init": 1e-4,
+                     "ipopt.acceptable_tol": float(cfg.warm_acceptable_tol),
+                     "ipopt.acceptable_iter": int(cfg.warm_acceptable_iter)})
     return opts
 
 
@@ -865,6 +891,7 @@ class _Solver:
         # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor); the plan must honour the box
         c_opt = np.clip(np.asarray(sol["x"]).ravel()[:built.n_c], lbc, ubc)
         metric0 = float(built.objective_fn(c0, p))
+        violation = self._violation(built, c_opt, p, lbg_ineq)
         per = KAPPA * cfg.n_ctrl
         if status in (SolveStatus.TIMEOUT, SolveStatus.ITERATION_LIMIT) \
                 and int(stats.get("iter_count", 0)) > 0 \
@@ -883,12 +910,22 @@ class _Solver:
                      for r in range(n_robots_in_x)]
             return PlanResult(status, plans[0], metric, metric0, int(stats.get("iter_count", 0)),
                               elapsed, False, stats.get("return_status", ""),
-                              *_eval_breakdown(stats)), plans
+                              *_eval_breakdown(stats), violation), plans
         log.warning("solve %s (%s); keeping the previous plan", status.value,
                     stats.get("return_status"))
         return PlanResult(status, previous, float("nan"), metric0, int(stats.get("iter_count", 0)),
                           elapsed, True, stats.get("return_status", ""),
-                          *_eval_breakdown(stats)), []
+                          *_eval_breakdown(stats), violation), []
+
+    @staticmethod
+    def _violation(built: _Built, c: np.ndarray, p: np.ndarray, lbg_ineq: np.ndarray) -> float:
+        """Largest miss of an inequality row at control points ``c`` (single shooting)."""
+        if not np.all(np.isfinite(c)):
+            return float("nan")
+        g = np.asarray(built.constraints_fn(c, p), dtype=float).ravel()
+        miss = lbg_ineq - g
+        miss = miss[np.isfinite(miss)]
+        return float(max(0.0, miss.max())) if miss.size else 0.0
 
     @staticmethod
     def _usable_iterate(built: _Built, c: np.ndarray, c0: np.ndarray, p: np.ndarray,

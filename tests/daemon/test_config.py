@@ -40,6 +40,7 @@ replan_period_s = 2.0
 separation_speed_m_s = 0.4
 edge_shrink_speed_m_s = 0.75
 edge_penalty_per_m2 = 20
+warm_acceptable_tol = 0.001
 [safety]
 after_hold = "hold"
 [vehicles.2]
@@ -54,8 +55,8 @@ x0 = [0, 3, 0, 0]
     assert cfg.estimation.r_m2 == 0.01
     assert cfg.planner.objective == "trace" and cfg.planner.horizon_mode == "fixed_tf"
     pc = cfg.planner.planner_config()     # what the daemon's solver is built with
-    assert (pc.separation_speed_m_s, pc.edge_shrink_speed_m_s, pc.edge_penalty_per_m2) == \
-        (0.4, 0.75, 20.0)
+    assert (pc.separation_speed_m_s, pc.edge_shrink_speed_m_s, pc.edge_penalty_per_m2,
+            pc.warm_acceptable_tol) == (0.4, 0.75, 20.0, 0.001)
     assert cfg.vehicle(2).mavlink == "udpin:127.0.0.1:14541"
     assert list(cfg.initial_estimate(5)) == [0, 3, 0, 0]
     with pytest.raises(Exception):
@@ -82,6 +83,7 @@ x0 = [0, 3, 0, 0]
     ({"planner": {"separation_speed_m_s": 0.0}}, "planner.separation_speed_m_s"),
     ({"planner": {"edge_shrink_speed_m_s": -0.5}}, "planner.edge_shrink_speed_m_s"),
     ({"planner": {"edge_penalty_per_m2": float("inf")}}, "planner.edge_penalty_per_m2"),
+    ({"planner": {"warm_acceptable_tol": 1e-6}}, "planner.warm_acceptable_tol"),   # < tol
     ({"safety": {"after_hold": "land"}}, "safety.after_hold"),
     ({"safety": {"auto_engage": "yes"}}, "safety.auto_engage"),
     ({"safety": {"brake_s": -1}}, "safety.brake_s"),

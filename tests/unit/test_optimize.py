@@ -280,6 +280,7 @@ def test_interrupted_solve_flies_its_iterate_only_when_feasible_and_better():
             if res.status is op.SolveStatus.FEASIBLE:
                 assert not res.kept_previous and planner.current is res.plan
                 assert flown_safely(q, res.plan, nbrs)
+                assert res.max_violation_m <= op.FEASIBILITY_TOL_M
             else:
                 assert res.status is op.SolveStatus.ITERATION_LIMIT
                 # the previous plan stays, unless it would hit a neighbour: then braking
@@ -325,6 +326,10 @@ def test_bad_parameters_raise_value_error():
         planner.solve(0.0, TF, q[1], priors[1], nbrs * 2)
     with pytest.raises(ValueError, match="collision_m"):
         op.PlannerConfig(collision_m=6.0)
+    with pytest.raises(ValueError, match="warm_acceptable_tol"):
+        op.PlannerConfig(tol=1e-3, warm_acceptable_tol=1e-4)    # looser than the full stop
+    with pytest.raises(ValueError, match="warm_acceptable_iter"):
+        op.PlannerConfig(warm_acceptable_iter=0)
 
 
 def test_long_tree_edge_must_shrink_and_is_not_relaxed():
@@ -559,3 +564,38 @@ def test_prepare_builds_both_ipopt_instances_before_the_first_solve():
     assert planner.built.solvers == {}
     planner.prepare()
     assert set(planner.built.solvers) == {False, True}
+
+
+def test_warm_resolve_stops_at_the_acceptable_level_and_keeps_its_rows():
+    """A receding-horizon re-solve (1 s later, warm-started from the plan in force and its
+    multipliers) stops at IPOPT's acceptable level (PlannerConfig.warm_acceptable_tol), in
+    fewer iterations than the same re-solve run to the full tolerance; its plan keeps yl on
+    a grid ten times finer than the optimizer's (the sampling margin covers what lies
+    between samples) up to ACCEPTABLE_VIOLATION_M, never does worse than the plan in force,
+    and keeps at least 0.9 of the full re-solve's metric (the bench's worst over 30 such
+    re-solves was 0.94, its median 0.999: docs/performance.md, session 13)."""
+    from planner import bench
+
+    sc = bench.local_scenario(np.random.default_rng(0), 2, wall_cap_s=CFG.max_wall_time_s)
+    first = op.LocalPlanner(sc.cfg, op.Role.FOLLOWER, 2)
+    assert first.solve(*sc.solve_args(), warm=False).status.converged
+    later = sc.advanced(first.current)                     # everyone flew 1 s of their plan
+    full = replace(sc.cfg, warm_acceptable_tol=10 * sc.cfg.tol, warm_acceptable_iter=5)
+    results = {}
+    for name, cfg in (("acceptable", sc.cfg), ("full", full)):
+        planner = op.LocalPlanner(cfg, op.Role.FOLLOWER, 2)
+        planner.current, planner._lam = first.current, first._lam
+        results[name] = planner.solve(*later.solve_args(), warm=True)
+    acc, ref = results["acceptable"], results["full"]
+    assert acc.status.converged and ref.status is op.SolveStatus.OPTIMAL
+    assert acc.iterations < ref.iterations, (acc.iterations, ref.iterations)
+    assert acc.objective >= acc.objective_initial
+    assert acc.objective >= 0.9 * ref.objective, acc.objective / ref.objective
+    assert acc.max_violation_m <= op.ACCEPTABLE_VIOLATION_M
+    t0, horizon, pose0, _, nbrs = later.solve_args()
+    fine = 10 * sc.cfg.n_steps
+    own = op.predict_poses(pose0, acc.plan, t0, horizon, fine)[1:, :3]
+    for nb in nbrs:
+        other = op.predict_poses(nb.pose0, nb.plan, t0, horizon, fine)[1:, :3]
+        dmin = np.linalg.norm(own - other, axis=1).min()
+        assert dmin >= sc.cfg.collision_m - op.ACCEPTABLE_VIOLATION_M, (nb.vehicle_id, dmin)
