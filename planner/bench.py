@@ -400,12 +400,14 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
         if with_local:
             _build_local(capped_cfg, Role.FOLLOWER, n_nb, Objective.SAME).solver(capped_cfg, False)
         cold_zero, cold_rand, warm, capped, warm_vs_converged = [], [], [], [], []
+        warm_problems = []     # (scenario, plan in force, our warm record): the baseline's
+        nb_rep = min(baseline_repeats, repeats) if with_baseline else 0
         if with_local or with_baseline:
-            for sc, guess in zip(scenarios, guesses):
+            for k_sc, (sc, guess) in enumerate(zip(scenarios, guesses)):
                 lp = LocalPlanner(sc.cfg, Role.FOLLOWER, n_nb, Objective.SAME)
                 rec = _timed(lp.solve, *sc.solve_args(), initial=guess, warm=False)
                 cold_rand.append(rec)
-                if not with_local:
+                if not with_local and k_sc >= nb_rep:
                     continue
                 cur, plan = sc, lp.current
                 for _ in range(WARM_CHAIN):
@@ -414,8 +416,14 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                     cur = cur.advanced(plan)
                     state = (lp.current, lp._lam)
                     warm.append(_timed(lp.solve, *cur.solve_args(), warm=True))
-                    warm_vs_converged.append(_vs_converged(sc.cfg, n_nb, state, cur, warm[-1][0]))
+                    if with_local:
+                        warm_vs_converged.append(
+                            _vs_converged(sc.cfg, n_nb, state, cur, warm[-1][0]))
+                    if k_sc < nb_rep:
+                        warm_problems.append((cur, state[0], warm[-1]))
                     plan = lp.current
+                if not with_local:
+                    continue
                 lz = LocalPlanner(sc.cfg, Role.FOLLOWER, n_nb, Objective.SAME)
                 cold_zero.append(_timed(lz.solve, *sc.solve_args(), warm=False))
                 # the same cold solve under the daemon's default cap: what a capped solve
@@ -443,7 +451,6 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                                     for _, w, _ in cold_zero + cold_rand)),
                     "warm": int(sum(w > PlannerConfig().max_wall_time_s for _, w, _ in warm))}})
         if with_baseline:
-            nb_rep = min(baseline_repeats, repeats)
             base = []
             for sc, guess, (ours, w_ours, c_ours) in list(zip(scenarios, guesses, cold_rand))[:nb_rep]:
                 out, w, c = _timed(slsqp_baseline, sc, guess)
@@ -452,9 +459,34 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                              "ours_objective": ours.objective, "ours_status": ours.status.value,
                              "ours_iterations": ours.iterations,
                              "ours_violation_m": constraint_violation(sc, ours.plan)})
+            # the receding-horizon re-solves: SLSQP from the same guess as ours (the plan
+            # in force, shifted to the new horizon), against our warm-started solve
+            base_warm = []
+            for cur, in_force, (ours, w_ours, c_ours) in warm_problems:
+                out, w, c = _timed(slsqp_baseline, cur, in_force)
+                base_warm.append({"wall_s": w, "cpu_s": c, "ours_wall_s": w_ours,
+                                  "ours_cpu_s": c_ours, "objective": out["objective"],
+                                  "success": out["success"], "nfev": out["nfev"],
+                                  "ours_objective": ours.objective})
             bw = [b["wall_s"] for b in base]
             ow = [b["ours_wall_s"] for b in base]
+            if base_warm:
+                bww = [b["wall_s"] for b in base_warm]
+                oww = [b["ours_wall_s"] for b in base_warm]
+                warm_row = {
+                    "runs": base_warm, "baseline_wall": _stats(bww), "ours_wall": _stats(oww),
+                    "speed_ratio_median": float(np.median(bww) / np.median(oww)),
+                    "speed_ratio_cpu_median": float(np.median([b["cpu_s"] for b in base_warm])
+                                                    / np.median([b["ours_cpu_s"]
+                                                                 for b in base_warm])),
+                    "objective_ratio_per_run_median": float(np.nanmedian(
+                        [b["ours_objective"] / b["objective"] for b in base_warm])),
+                    "baseline_success": int(sum(b["success"] for b in base_warm)),
+                    "baseline_nfev_median": float(np.median([b["nfev"] for b in base_warm]))}
+            else:
+                warm_row = {"runs": []}
             base_rows.append({
+                "warm": warm_row,
                 "neighbours": n_nb, "runs": base,
                 "baseline_wall": _stats(bw), "baseline_cpu": _stats([b["cpu_s"] for b in base]),
                 "ours_wall": _stats(ow),
@@ -740,6 +772,22 @@ def markdown(report: dict) -> str:
                        f"{100 * r['baseline_constraint_time_share']:.0f}% | "
                        f"{len(r['runs'])} |")
         out.append("")
+        warm_rows = [r for r in report["baseline"] if r.get("warm", {}).get("runs")]
+        if warm_rows:
+            out += ["Receding-horizon re-solves (+1 s), SLSQP from the same shifted plan in force "
+                    "as our warm-started solve:", "",
+                    "| neighbours | SLSQP median ms | ours (warm) median ms | speed ratio (wall / CPU) "
+                    "| ours / SLSQP metric | SLSQP success | SLSQP f evals | runs |",
+                    "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            for r in warm_rows:
+                w = r["warm"]
+                out.append(f"| {r['neighbours']} | {_ms(w['baseline_wall']['median_s'])} | "
+                           f"{_ms(w['ours_wall']['median_s'])} | {w['speed_ratio_median']:.1f}x / "
+                           f"{w['speed_ratio_cpu_median']:.1f}x | "
+                           f"{w['objective_ratio_per_run_median']:.3g} | "
+                           f"{w['baseline_success']}/{len(w['runs'])} | "
+                           f"{w['baseline_nfev_median']:.0f} | {len(w['runs'])} |")
+            out.append("")
     if report.get("targets"):
         out += ["## Targets (issue 4)", "", "| target | measured | met |", "| --- | --- | --- |"]
         for t in report["targets"]:
@@ -772,6 +820,11 @@ def _targets(report: dict) -> list[dict]:
         ratio = r["speed_ratio_median"]
         out.append({"target": f">= 10x faster than SLSQP, {r['neighbours']} neighbours (cold vs cold)",
                     "measured": f"{ratio:.1f}x", "value": ratio, "met": bool(ratio >= 10.0)})
+        if r.get("warm", {}).get("runs"):
+            ratio = r["warm"]["speed_ratio_median"]
+            out.append({"target": f">= 10x faster than SLSQP, {r['neighbours']} neighbours "
+                                  "(re-solve from the same shifted plan)",
+                        "measured": f"{ratio:.1f}x", "value": ratio, "met": bool(ratio >= 10.0)})
     return out
 
 

@@ -127,3 +127,25 @@ def test_bench_central_with_the_limited_memory_hessian(tmp_path, capsys):
         assert math.isfinite(value) and value > 0, (key, value)
     assert any("limited-memory Hessian" in t["target"] for t in report["targets"])
     assert "3 robots, limited-memory Hessian" in capsys.readouterr().out
+
+
+def test_bench_baseline_compares_cold_and_receding_horizon_solves(tmp_path, capsys):
+    """One scenario per neighbour count: SLSQP on our cold solve's problem and guess, and on
+    each of our warm re-solves' problems from the same shifted plan in force."""
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--only", "baseline", "--repeats", "1", "--baseline-repeats", "1",
+                 "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert "local" not in report
+    assert [r["neighbours"] for r in report["baseline"]] == [2, 7]
+    for row in report["baseline"]:
+        assert len(row["runs"]) == 1
+        warm = row["warm"]
+        assert len(warm["runs"]) == 3                     # the bench's warm chain
+        for run in warm["runs"]:
+            assert run["wall_s"] > 0 and run["ours_wall_s"] > 0
+            assert math.isfinite(run["objective"]) and run["objective"] > 0
+        assert warm["speed_ratio_median"] > 0 and math.isfinite(warm["objective_ratio_per_run_median"])
+    targets = [t["target"] for t in report["targets"]]
+    assert sum("re-solve from the same shifted plan" in t for t in targets) == 2
+    assert "Receding-horizon re-solves" in capsys.readouterr().out
