@@ -856,33 +856,40 @@ def batch_map(x_prior, P0, history: BatchHistory, *, x0_init=None, extra_starts=
     Minimizes ``|x0 - x_prior|^2_{P0^-1} + sum_k |z_k - h_k(x_k(x0))|^2_{R_k^-1}`` through the
     exact (deterministic) dynamics, in closed form in x0 (:class:`_BatchProblem`), by
     Levenberg-Marquardt from ``x0_init`` (default the prior mean) and from each of
-    ``extra_starts``, keeping the lowest cost, and re-solves once without the measurements
-    whose whitened residual exceeds ``gate_sigma``.  The covariance is then recursed along the
+    ``extra_starts``, re-solving each once without the measurements whose whitened residual
+    exceeds ``gate_sigma``, and keeps the start of lowest *truncated* cost: the kept
+    residuals' squares plus ``gate_sigma^2`` for each measurement gated out.  (Comparing the
+    kept residuals alone let a wrong basin that gated out 140 of a history's 152 ranges win
+    with cost 24 against the right basin's 160: a follower of Table III was moved 5 m off
+    at its 10 s solve, docs/estimation.md.)  The covariance is then recursed along the
     MAP trajectory (predictions with F P F^T + Q, Joseph updates with the Jacobians at the MAP
     states), so the result is the linearized filter about the best trajectory rather than
     about the running estimates.
 
     Returns (x_end, P_end, x0_map, n_iterations, n_outliers, cost, n_residuals): ``cost`` is
-    the minimized sum of squared whitened residuals (prior included), ``n_residuals`` the
-    number of scalar measurements kept; at the right minimum ``cost`` is about
-    chi-square(n_residuals + n) distributed, a far larger one flags a wrong basin.
+    the truncated cost above (prior included), ``n_residuals`` the number of scalar
+    measurements in the history, gated or not; at the right minimum ``cost`` is about
+    chi-square(n_residuals + n) distributed (truncation only lowers it), a far larger one
+    flags a wrong basin.  The covariance uses the kept measurements only.
     """
     prob = history if isinstance(history, _BatchProblem) else _BatchProblem(history)
     x_prior = np.asarray(x_prior, dtype=float)
     L0inv = np.linalg.inv(np.linalg.cholesky(P0))
     starts = [x_prior] if x0_init is None else [np.asarray(x0_init, dtype=float)]
     starts += [np.asarray(v, dtype=float) for v in extra_starts]
+    gate2 = 0.0 if gate_sigma is None else float(gate_sigma) ** 2
     best = None
     for start in starts:
         mask = np.ones(prob.M, dtype=bool)
         x0, cost, it, n_out = _lm_solve(prob, start.copy(), x_prior, L0inv, mask,
                                         max_iterations, gate_sigma, tol)
-        if best is None or cost < best[1]:
-            best = (x0, cost, it, n_out, mask)
+        truncated = cost + gate2 * n_out
+        if best is None or truncated < best[1]:
+            best = (x0, truncated, it, n_out, mask)
     x0, best_cost, total_iter, n_out, mask = best
     P_end = _covariance_along(prob, x0, np.asarray(P0, dtype=float), mask)
     x_end = prob.states(x0)[-1].reshape(-1)
-    return x_end, P_end, x0, total_iter, n_out, best_cost, int(mask.sum())
+    return x_end, P_end, x0, total_iter, n_out, best_cost, int(prob.M)
 
 
 def _covariance_along(prob: _BatchProblem, x0, P0, mask) -> np.ndarray:

@@ -676,3 +676,38 @@ def test_batch_solve_is_skipped_when_its_history_holds_none_of_the_fused_ranges(
     yaw_err = abs((f.x_hat_i[3] - x_true[-1, 0, 3] + np.pi) % (2 * np.pi) - np.pi)
     assert yaw_err < 0.55, yaw_err          # one prior sigma
     assert nees(x_true[-1, 0], f.x_hat_i, f.P_i) < chi2.ppf(0.999, KAPPA)
+
+
+def test_batch_map_compares_starts_by_truncated_cost_not_by_the_ranges_they_kept():
+    """A start 8.5 m off ends its first solve in a wrong basin that misses many of the 30
+    ranges by more than the gate; its re-solve without them fits the rest well.  Compared on
+    the kept residuals only, it beat the start that explains all 30 ranges (whose cost is a
+    plausible chi-square(34)), and the batch solve took the wrong basin (Table III: a
+    follower moved 5 m off at its 10 s solve).  Each gated range now costs gate_sigma^2,
+    so adding the far start changes nothing: the solution is the near start's."""
+    from planner.estimation import BatchHistory, batch_map
+    rng = np.random.default_rng(3)
+    dt, k_steps, sd = 0.05, 120, 0.05
+    u = np.zeros((k_steps, 2, 4))
+    u[:, 1] = (0.8, 0.0, 0.0, 0.4)                     # the follower circles, the leader hovers
+    q0 = np.array([[0.0, 0.0, 0.0, 0.0], [3.0, 0.5, 0.0, 1.0]])
+    x_true = leader_frame_state(propagate_global(q0, u, dt))[:, 0]      # (K+1, 4)
+    hist = BatchHistory(1)
+    for k in range(k_steps):
+        hist.add_step(ZohGroupStep(u[k], dt), np.zeros((4, 4)))
+        if k % 4 == 3:
+            z = np.linalg.norm(x_true[k + 1, :3]) + rng.normal(0.0, sd)
+            hist.add_ranges(np.ones((1, 1)), np.zeros((1, 3)), np.array([z]), np.array([[sd * sd]]))
+    P0 = np.diag([0.4, 0.4, 0.4, 0.3])
+    x_prior = x_true[0] + np.array([0.5, -0.4, 0.2, 0.3])
+    far = x_true[0] + np.array([-6.0, -6.0, 0.0, 0.0])
+    near = batch_map(x_prior, P0, hist, x0_init=x_prior, gate_sigma=4.0)
+    alone = batch_map(x_prior, P0, hist, x0_init=far, gate_sigma=4.0)
+    both = batch_map(x_prior, P0, hist, x0_init=x_prior, extra_starts=[far], gate_sigma=4.0)
+    # the near start explains the data: few ranges gated, cost a plausible chi-square
+    assert near[6] == 30 and near[4] <= 2 and near[5] < chi2.ppf(0.999, 30 + 4)
+    # the far start gates a third or more of them; on the kept residuals it would have won
+    assert alone[4] >= 10 and alone[5] >= alone[4] * 4.0 ** 2
+    assert alone[5] - alone[4] * 4.0 ** 2 < near[5] - near[4] * 4.0 ** 2
+    # with both starts the near one wins: the same solution and cost as from it alone
+    assert np.allclose(both[0], near[0]) and both[5] == near[5] and both[4] == near[4]
