@@ -252,7 +252,17 @@ def test_a_frozen_daemon_is_not_waited_for_and_rejoins_after_sigcont(freeze_run)
     relisted = 0
     for vid in ("1", "3"):
         status = faults["daemon_status"][vid]
-        assert lo <= _drop_time(status, 2, t0) <= hi, status
+        drop = _drop_time(status, 2, t0)
+        assert drop <= hi, status
+        if drop < lo:
+            # before the timeout only if vehicle 2's last State (sent at the freeze) had
+            # fallen out of Du of this vehicle (its estimate; 1 m to spare for the
+            # estimates): the neighbour set is the fresh States within Du.  Seen once (git
+            # 05d99ac): vehicle 3 flew away from the frozen one and dropped it at 3.55 s
+            d = np.linalg.norm(_leader_frame_at(rec, drop, int(vid))[:3]
+                               - _leader_frame_at(rec, t0, 2)[:3]) if vid != "1" else \
+                np.linalg.norm(_leader_frame_at(rec, t0, 2)[:3])
+            assert d > PlanningSection().d_up_m - 1.0, (drop, d, status)
         back = _first(status, lambda e: e[0] >= t1 and 2 in e[2])
         # the resumed daemon's first State comes with its first tick after SIGCONT, and a
         # vehicle within Du (1 m to spare for the estimates) lists it again at once; one
