@@ -203,9 +203,10 @@ class PlannerConfig:
     tol: float = 1e-4
     # warm-started re-solves (the receding-horizon replans) stop at the first iterate at
     # IPOPT's acceptable level: scaled KKT error <= warm_acceptable_tol and every row within
-    # ACCEPTABLE_VIOLATION_M, for warm_acceptable_iter consecutive iterates.  Their
-    # iterations after it change the metric by < 1e-3 (relative) while IPOPT drives a nearly
-    # flat objective to tol: half the time of a warm solve (docs/performance.md, session 13)
+    # ACCEPTABLE_VIOLATION_M, for warm_acceptable_iter consecutive iterates.  IPOPT spent
+    # the iterations after it polishing a nearly flat objective: stopping there halves a
+    # warm solve, for plans of 0.9997 (median; worst 0.97) of the fully converged re-solve's
+    # metric (docs/performance.md, session 13)
     warm_acceptable_tol: float = 1e-2
     warm_acceptable_iter: int = 1
 
@@ -895,7 +896,7 @@ class _Solver:
         per = KAPPA * cfg.n_ctrl
         if status in (SolveStatus.TIMEOUT, SolveStatus.ITERATION_LIMIT) \
                 and int(stats.get("iter_count", 0)) > 0 \
-                and self._usable_iterate(built, c_opt, c0, p, lbg_ineq, metric0):
+                and self._usable_iterate(built, c_opt, c0, p, lbg_ineq, metric0, violation):
             status = SolveStatus.FEASIBLE
             elapsed = time.perf_counter() - start        # the check is part of the solve
         if status.accepted and np.all(np.isfinite(c_opt)):
@@ -919,33 +920,32 @@ class _Solver:
 
     @staticmethod
     def _violation(built: _Built, c: np.ndarray, p: np.ndarray, lbg_ineq: np.ndarray) -> float:
-        """Largest miss of an inequality row at control points ``c`` (single shooting)."""
+        """Largest miss (m) of an inequality row at control points ``c``, on the poses they
+        give (single shooting): 0 if every row holds, nan if ``c`` or a row is not finite."""
         if not np.all(np.isfinite(c)):
             return float("nan")
         g = np.asarray(built.constraints_fn(c, p), dtype=float).ravel()
-        miss = lbg_ineq - g
-        miss = miss[np.isfinite(miss)]
+        if not np.all(np.isfinite(g)):
+            return float("nan")
+        miss = np.where(np.isfinite(lbg_ineq), lbg_ineq - g, -np.inf)   # -inf: a row not imposed
         return float(max(0.0, miss.max())) if miss.size else 0.0
 
     @staticmethod
     def _usable_iterate(built: _Built, c: np.ndarray, c0: np.ndarray, p: np.ndarray,
-                        lbg_ineq: np.ndarray, metric0: float) -> bool:
+                        lbg_ineq: np.ndarray, metric0: float, violation: float) -> bool:
         """An interrupted solve's last iterate is worth flying if it satisfies every
         inequality to ``FEASIBILITY_TOL_M``, re-evaluated in single shooting (on the poses
         the plan really gives, not on IPOPT's not yet consistent lifted variables), has a
         finite metric, and either the initial guess (the plan in force, shifted to the new
         horizon) misses a row by more than ``GUESS_VIOLATION_M`` or the iterate improves
-        the guess's metric by at least ``MIN_IMPROVEMENT`` (relative)."""
-        if not np.all(np.isfinite(c)):
-            return False
-        g = np.asarray(built.constraints_fn(c, p), dtype=float).ravel()
-        if not np.all(g >= lbg_ineq - FEASIBILITY_TOL_M):
+        the guess's metric by at least ``MIN_IMPROVEMENT`` (relative).  ``violation``:
+        :meth:`_violation` of ``c``."""
+        if not violation <= FEASIBILITY_TOL_M:          # nan included
             return False
         metric = float(built.objective_fn(c, p))
         if not np.isfinite(metric):
             return False
-        g0 = np.asarray(built.constraints_fn(c0, p), dtype=float).ravel()
-        if not np.all(g0 >= lbg_ineq - GUESS_VIOLATION_M):
+        if not _Solver._violation(built, c0, p, lbg_ineq) <= GUESS_VIOLATION_M:
             return True
         return bool(metric > metric0 + MIN_IMPROVEMENT * abs(metric0))
 
