@@ -469,42 +469,34 @@ def bench_local(rng, repeats: int, wall_cap_s: float, with_baseline: bool, with_
                                   "success": out["success"], "nfev": out["nfev"],
                                   "ours_objective": ours.objective})
             bw = [b["wall_s"] for b in base]
-            ow = [b["ours_wall_s"] for b in base]
-            if base_warm:
-                bww = [b["wall_s"] for b in base_warm]
-                oww = [b["ours_wall_s"] for b in base_warm]
-                warm_row = {
-                    "runs": base_warm, "baseline_wall": _stats(bww), "ours_wall": _stats(oww),
-                    "speed_ratio_median": float(np.median(bww) / np.median(oww)),
-                    "speed_ratio_cpu_median": float(np.median([b["cpu_s"] for b in base_warm])
-                                                    / np.median([b["ours_cpu_s"]
-                                                                 for b in base_warm])),
-                    "objective_ratio_per_run_median": float(np.nanmedian(
-                        [b["ours_objective"] / b["objective"] for b in base_warm])),
-                    "baseline_success": int(sum(b["success"] for b in base_warm)),
-                    "baseline_nfev_median": float(np.median([b["nfev"] for b in base_warm]))}
-            else:
-                warm_row = {"runs": []}
             base_rows.append({
-                "warm": warm_row,
-                "neighbours": n_nb, "runs": base,
-                "baseline_wall": _stats(bw), "baseline_cpu": _stats([b["cpu_s"] for b in base]),
-                "ours_wall": _stats(ow),
-                "speed_ratio_median": float(np.median(bw) / np.median(ow)),
-                "speed_ratio_per_run_median": float(np.median(np.asarray(bw) / np.asarray(ow))),
-                "speed_ratio_cpu_median": float(np.median([b["cpu_s"] for b in base])
-                                                / np.median([b["ours_cpu_s"] for b in base])),
+                "warm": _baseline_comparison(base_warm) if base_warm else {"runs": []},
+                "neighbours": n_nb, **_baseline_comparison(base),
+                "speed_ratio_per_run_median": float(np.median(
+                    np.asarray(bw) / np.asarray([b["ours_wall_s"] for b in base]))),
+                "baseline_cpu": _stats([b["cpu_s"] for b in base]),
                 "baseline_objective_median": float(np.median([b["objective"] for b in base])),
                 "ours_objective_median": float(np.nanmedian([b["ours_objective"] for b in base])),
-                "objective_ratio_per_run_median": float(np.nanmedian(
-                    [b["ours_objective"] / b["objective"] for b in base])),
-                "baseline_success": int(sum(b["success"] for b in base)),
-                "baseline_nfev_median": float(np.median([b["nfev"] for b in base])),
                 "baseline_objective_time_share": float(
                     np.sum([b["objective_time_s"] for b in base]) / np.sum(bw)),
                 "baseline_constraint_time_share": float(
                     np.sum([b["constraint_time_s"] for b in base]) / np.sum(bw))})
     return local_rows, base_rows
+
+
+def _baseline_comparison(runs: list) -> dict:
+    """SLSQP against our solve on the same problems: the fields common to the cold and the
+    receding-horizon comparisons (runs: dicts with wall_s, cpu_s, ours_wall_s, ours_cpu_s,
+    objective, ours_objective, success, nfev)."""
+    bw, ow = [r["wall_s"] for r in runs], [r["ours_wall_s"] for r in runs]
+    return {"runs": runs, "baseline_wall": _stats(bw), "ours_wall": _stats(ow),
+            "speed_ratio_median": float(np.median(bw) / np.median(ow)),
+            "speed_ratio_cpu_median": float(np.median([r["cpu_s"] for r in runs])
+                                            / np.median([r["ours_cpu_s"] for r in runs])),
+            "objective_ratio_per_run_median": float(np.nanmedian(
+                [r["ours_objective"] / r["objective"] for r in runs])),
+            "baseline_success": int(sum(r["success"] for r in runs)),
+            "baseline_nfev_median": float(np.median([r["nfev"] for r in runs]))}
 
 
 # ----------------------------------------------------------------------------- baseline

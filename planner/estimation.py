@@ -859,8 +859,8 @@ def batch_map(x_prior, P0, history: BatchHistory, *, x0_init=None, extra_starts=
     ``extra_starts``, re-solving each once without the measurements whose whitened residual
     exceeds ``gate_sigma``, and keeps the start of lowest *truncated* cost: the kept
     residuals' squares plus ``gate_sigma^2`` for each measurement gated out.  (Comparing the
-    kept residuals alone let a wrong basin that gated out 140 of a history's 152 ranges win
-    with cost 24 against the right basin's 160: a follower of Table III was moved 5 m off
+    kept residuals alone let a wrong basin that gated out 139 of a history's 152 ranges win
+    with cost 24 against the right basin's 265: a follower of Table III was moved 5 m off
     at its 10 s solve, docs/estimation.md.)  The covariance is then recursed along the
     MAP trajectory (predictions with F P F^T + Q, Joseph updates with the Jacobians at the MAP
     states), so the result is the linearized filter about the best trajectory rather than
